@@ -1,0 +1,131 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from bayes_policy_search.models import BLRRegressor, blr
+
+f64 = torch.float64
+
+
+def _sinc_data(n=100, noise=0.1, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=g, dtype=f64) * 8 - 4
+    y = torch.sin(5 * x) / x + noise * torch.randn(n, 1, generator=g, dtype=f64)
+    return x, y
+
+
+def test_fit_recovers_noise_level():
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(400, 2, generator=g, dtype=f64) * 4 - 2
+    f = torch.stack([torch.sin(2 * x[:, 0]) * x[:, 1], torch.cos(x[:, 0] + x[:, 1])], -1)
+    true_sd = torch.tensor([0.05, 0.2], dtype=f64)
+    y = f + true_sd * torch.randn(400, 2, generator=g, dtype=f64)
+    m = BLRRegressor(2, 2, num_features=150)
+    m.fit(x, y)
+    fitted_sd = m.noise_var.sqrt() * m.y_std
+    assert torch.all((fitted_sd / true_sd - 1).abs() < 0.2), fitted_sd
+
+
+def test_thesis_fig_2_2_uncertainty_inside_and_outside_data():
+    x, y = _sinc_data()
+    m = BLRRegressor(1, 1, num_features=100)
+    m.fit(x, y, restarts=2, generator=torch.Generator().manual_seed(0))
+    inside = torch.linspace(-3.8, 3.8, 50, dtype=f64).unsqueeze(-1)
+    outside = torch.cat([torch.linspace(-6, -4.5, 10), torch.linspace(4.5, 6, 10)]).to(f64)
+    mean_in, var_in = m.predict(inside, include_noise=False)
+    _, var_out = m.predict(outside.unsqueeze(-1), include_noise=False)
+    truth = torch.sin(5 * inside) / inside
+    assert float((mean_in - truth).abs().mean()) < 0.1
+    assert float(var_in.sqrt().max()) < 0.2
+    assert float(var_out.sqrt().min()) > 3 * float(var_in.sqrt().max())
+
+
+def test_predict_in_original_units_and_delta_targets():
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(300, 3, generator=g, dtype=f64) * torch.tensor([1.0, 10.0, 0.1], dtype=f64)
+    y = x[:, :2] + 0.5 * torch.sin(x[:, 2:3] * 10) + 0.01 * torch.randn(300, 2, generator=g,
+                                                                         dtype=f64)
+    m = BLRRegressor(3, 2, num_features=60, delta=True)
+    m.fit(x, y)
+    mean, var = m.predict(x[:20])
+    assert mean.shape == (20, 2) and var.shape == (20, 2)
+    assert float((mean - y[:20]).abs().max()) < 0.1
+    # the predictive equals the raw BLR predictive scaled back by hand
+    xn = m.normalize_inputs(x[:20])
+    mb, vb = blr.predict(m.posterior, m.phi(xn))
+    torch.testing.assert_close(mean[:, 1], x[:20, 1] + mb[1, :, 0] * m.y_std[1] + m.y_mean[1])
+    torch.testing.assert_close(var[:, 1], vb[1] * m.y_std[1] ** 2)
+
+
+def test_shared_covariance_shares_one_variance_per_point():
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(200, 2, generator=g, dtype=f64)
+    y = torch.stack([x.sum(-1), x.prod(-1)], -1)
+    m = BLRRegressor(2, 2, num_features=40, shared_covariance=True, normalize_targets=False)
+    m.fit(x, y)
+    assert m.posterior.chol.shape == (1, 40, 40) and m.posterior.phi_t_y.shape == (1, 40, 2)
+    _, var = m.predict(x[:10])
+    torch.testing.assert_close(var[:, 0], var[:, 1])
+
+
+def test_independent_outputs_equal_separate_regressors():
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(100, 2, generator=g, dtype=f64)
+    y = torch.stack([torch.sin(x[:, 0]), torch.cos(x[:, 1])], -1)
+    both = BLRRegressor(2, 2, num_features=20)
+    both.fit(x, y, fit_hyperparameters=False)
+    for o in range(2):
+        one = BLRRegressor(2, 1, num_features=20)
+        with torch.no_grad():
+            one.features.omega.copy_(both.features.omega[o : o + 1])
+            one.features.phase.copy_(both.features.phase[o : o + 1])
+        one.fit(x, y[:, o : o + 1], fit_hyperparameters=False)
+        torch.testing.assert_close(one.predict(x)[0][:, 0], both.predict(x)[0][:, o])
+        torch.testing.assert_close(one.predict(x)[1][:, 0], both.predict(x)[1][:, o])
+
+
+def test_state_dict_round_trip_identical_predictions():
+    x, y = _sinc_data(50)
+    m = BLRRegressor(1, 1, num_features=30, seed=5)
+    m.fit(x, y, iterations=20)
+    m2 = BLRRegressor(1, 1, num_features=30, seed=99)
+    m2.load_state_dict(m.state_dict())
+    xs = torch.linspace(-5, 5, 11, dtype=f64).unsqueeze(-1)
+    for a, b in zip(m.predict(xs), m2.predict(xs)):
+        assert torch.equal(a, b)
+
+
+def test_noise_floor_holds_on_deterministic_data():
+    x = torch.linspace(-1, 1, 50, dtype=f64).unsqueeze(-1)
+    m = BLRRegressor(1, 1, num_features=10, noise_std_floor=1e-2)
+    m.fit(x, 2 * x)
+    assert float(m.noise_var.min()) >= 1e-4 and math.isfinite(m.fit(x, 2 * x).nll_per_point)
+
+
+@pytest.mark.parametrize(
+    ("x", "y", "match"),
+    [
+        (torch.zeros(5, 3, dtype=f64), torch.zeros(5, 1, dtype=f64), "in_dim=2"),
+        (torch.zeros(5, 2, dtype=f64), torch.zeros(4, 1, dtype=f64), r"N=5, O=1"),
+        (torch.zeros(0, 2, dtype=f64), torch.zeros(0, 1, dtype=f64), "N = 0"),
+        (torch.full((5, 2), math.nan, dtype=f64), torch.zeros(5, 1, dtype=f64), "non-finite"),
+        (torch.zeros(5, 2, dtype=f64), torch.full((5, 1), math.inf, dtype=f64), "non-finite"),
+    ],
+)
+def test_fit_bad_input(x, y, match):
+    with pytest.raises(ValueError, match=match):
+        BLRRegressor(2, 1, num_features=4).fit(x, y)
+
+
+def test_constructor_bad_input_and_predict_before_fit():
+    with pytest.raises(ValueError, match="num_features"):
+        BLRRegressor(2, 1, num_features=0)
+    with pytest.raises(ValueError, match="noise_std"):
+        BLRRegressor(2, 1, noise_std=-1.0)
+    with pytest.raises(ValueError, match="delta=True"):
+        BLRRegressor(1, 2, delta=True)
+    with pytest.raises(RuntimeError, match="call fit"):
+        BLRRegressor(2, 1).predict(torch.zeros(1, 2, dtype=f64))
