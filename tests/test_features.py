@@ -12,7 +12,11 @@ def _kernel_error(kernel: str, D: int, seeds: range) -> float:
     errs = []
     for s in seeds:
         f = RandomFourierFeatures(
-            3, D, lengthscale=torch.tensor([0.7, 1.3, 2.0]), signal_std=1.5, kernel=kernel,
+            3,
+            D,
+            lengthscale=torch.tensor([0.7, 1.3, 2.0]),
+            signal_std=1.5,
+            kernel=kernel,
             generator=torch.Generator().manual_seed(s),
         )
         with torch.no_grad():
@@ -45,14 +49,21 @@ def test_phases_cover_full_period_and_draws_are_buffers():
 
 def test_batch_shape_broadcasts_and_matches_single_maps():
     gen = torch.Generator().manual_seed(0)
-    f = RandomFourierFeatures(3, 16, batch_shape=(4,), generator=gen,
-                              lengthscale=torch.rand(4, 3, dtype=torch.float64) + 0.5)
+    f = RandomFourierFeatures(
+        3,
+        16,
+        batch_shape=(4,),
+        generator=gen,
+        lengthscale=torch.rand(4, 3, dtype=torch.float64) + 0.5,
+    )
     x = torch.randn(7, 3, dtype=torch.float64)
     out = f(x)
     assert out.shape == (4, 7, 16)
     for o in range(4):
-        ref = f.signal_std[o] * (2 / 16) ** 0.5 * torch.cos(
-            x @ (f.omega[o] / f.lengthscale[o]).T + f.phase[o]
+        ref = (
+            f.signal_std[o]
+            * (2 / 16) ** 0.5
+            * torch.cos(x @ (f.omega[o] / f.lengthscale[o]).T + f.phase[o])
         )
         torch.testing.assert_close(out[o], ref)
 

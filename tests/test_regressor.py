@@ -46,8 +46,11 @@ def test_thesis_fig_2_2_uncertainty_inside_and_outside_data():
 def test_predict_in_original_units_and_delta_targets():
     g = torch.Generator().manual_seed(2)
     x = torch.randn(300, 3, generator=g, dtype=f64) * torch.tensor([1.0, 10.0, 0.1], dtype=f64)
-    y = x[:, :2] + 0.5 * torch.sin(x[:, 2:3] * 10) + 0.01 * torch.randn(300, 2, generator=g,
-                                                                         dtype=f64)
+    y = (
+        x[:, :2]
+        + 0.5 * torch.sin(x[:, 2:3] * 10)
+        + 0.01 * torch.randn(300, 2, generator=g, dtype=f64)
+    )
     m = BLRRegressor(3, 2, num_features=60, delta=True)
     m.fit(x, y)
     mean, var = m.predict(x[:20])

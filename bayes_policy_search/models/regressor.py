@@ -289,6 +289,7 @@ class BLRRegressor(nn.Module):
                 final = float(-blr.log_marginal_likelihood(self._posterior(xn, tn)).sum())
         return final
 
+    @torch.no_grad()
     def negative_log_likelihood(self, x: Tensor, y: Tensor) -> float:
         """Mean negative log predictive density of held-out ``(x, y)`` in normalised units."""
         mean, var = self.predict_normalized(

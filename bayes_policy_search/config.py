@@ -1,0 +1,196 @@
+"""Frozen configs with the thesis settings per environment (thesis chapter 4, DESIGN.md)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from bayes_policy_search.optim.cmaes import CMAESConfig
+
+
+@dataclass(frozen=True)
+class RewardPrior:
+    """Hand-set hyperparameters for the learned reward model (no LML fit), in raw units.
+
+    Used where the LML fit is known to mislead: fitted on data that never saw the goal, the
+    reward model is confident the goal pays nothing (MountainCar, DESIGN.md "Belief tracking").
+    """
+
+    lengthscale: float = 1.0
+    """length-scale of the SE kernel on standardised inputs"""
+    signal_std: float = 2.3
+    """signal amplitude sf"""
+    noise_std: float = 1.0
+    """observation noise std, raw reward units"""
+    prior_std: float = 500.0
+    """prior std tau of the weights, raw reward units (prior function std ~ tau * sf)"""
+
+
+@dataclass(frozen=True)
+class BPSConfig:
+    """Settings of Bayesian policy search (thesis Algorithm 2)."""
+
+    env_id: str = "Pendulum-v1"
+    """gymnasium id of the task"""
+    episodes: int = 4
+    """real episodes in total, the random ones included"""
+    random_episodes: int = 1
+    """episodes with uniformly random actions before the first fit (Algorithm 2, line 1)"""
+    max_episode_steps: int | None = None
+    """cap on the steps of a real episode (None: the env's own limit)"""
+    horizon: int = 35
+    """H, imagined steps per rollout"""
+    particles: int = 30
+    """P, Monte Carlo particles per candidate"""
+    gamma: float = 0.995
+    """discount of the imagined return"""
+    features: int = 50
+    """D, random features per dynamics output"""
+    shared_covariance: bool = False
+    """one multi-output dynamics model instead of one per output (thesis: pybullet tasks)"""
+    delta_targets: bool = True
+    """model s' - s instead of s' (the thesis's text and seed code use s'; deltas fit better)"""
+    kernel: str = "se"
+    """kernel of the random features: se, matern12, matern32, matern52"""
+    fit_iterations: int = 100
+    """L-BFGS iterations of the hyperparameter fit per model and epoch"""
+    noise_std_floor: float = 1e-2
+    """lower bound of fitted noise std (standardised units). On Pendulum's deterministic
+    dynamics the fit drives the noise to any floor; at 1e-3 the fitted posterior is so
+    ill-conditioned that imagined states leave the data and the policy fails (eval -666 vs
+    -164 at 1e-2 after 2 episodes, seed 0)"""
+    reward: str = "learned"
+    """learned: a BLR reward model; known: the env's torch reward function"""
+    reward_features: int = 150
+    """D of the learned reward model"""
+    reward_inputs: str = "sa"
+    """inputs of the learned reward model: sa = [s, a] (thesis), sas = [s, a, s']"""
+    sample_reward: bool = True
+    """sample imagined rewards from the reward predictive (seed code) instead of its mean"""
+    reward_prior: RewardPrior | None = None
+    """hand-set reward hyperparameters (None: fit them by LML)"""
+    belief_tracking: bool = True
+    """update each particle's posterior at every imagined step (thesis eq. 3.3)"""
+    belief_input: bool = True
+    """feed the belief embedding to the policy"""
+    belief_dim: int | None = None
+    """K, belief embedding size (None: the state dim, as the thesis code)"""
+    hidden: tuple[int, ...] = (8,)
+    """tanh hidden layer sizes of the policy"""
+    cmaes: CMAESConfig = field(default_factory=CMAESConfig)
+    """CMA-ES settings (sigma0, popsize, generations per epoch, report)"""
+    rollout_dtype: str = "float64"
+    """float32 or float64 for imagined rollouts (fits are always float64)"""
+    eval_episodes: int = 10
+    """evaluation episodes after every real episode (fixed seeds)"""
+    eval_particles: int = 100
+    """particles for the logged imagined return of the chosen policy"""
+
+    def __post_init__(self) -> None:
+        checks = [
+            ("episodes", self.episodes, 1),
+            ("random_episodes", self.random_episodes, 1),
+            ("horizon", self.horizon, 1),
+            ("particles", self.particles, 1),
+            ("features", self.features, 1),
+            ("reward_features", self.reward_features, 1),
+            ("fit_iterations", self.fit_iterations, 0),
+            ("eval_episodes", self.eval_episodes, 0),
+            ("eval_particles", self.eval_particles, 1),
+        ]
+        for name, value, low in checks:
+            if not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, received {value!r}")
+        if self.random_episodes > self.episodes:
+            raise ValueError(
+                f"random_episodes ({self.random_episodes}) cannot exceed episodes ({self.episodes})"
+            )
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, received {self.max_episode_steps}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], received {self.gamma}")
+        if self.reward not in ("learned", "known"):
+            raise ValueError(f"reward must be 'learned' or 'known', received {self.reward!r}")
+        if self.reward_inputs not in ("sa", "sas"):
+            raise ValueError(
+                f"reward_inputs must be 'sa' or 'sas', received {self.reward_inputs!r}"
+            )
+        if self.rollout_dtype not in ("float32", "float64"):
+            raise ValueError(
+                f"rollout_dtype must be 'float32' or 'float64', received {self.rollout_dtype!r}"
+            )
+        if self.belief_dim is not None and self.belief_dim < 1:
+            raise ValueError(f"belief_dim must be >= 1 or None, received {self.belief_dim}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(
+                f"hidden must be non-empty positive layer sizes, received {self.hidden}"
+            )
+
+    def replace(self, **changes: Any) -> BPSConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> BPSConfig:
+        d = dict(d)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown config fields {sorted(unknown)}")
+        if isinstance(d.get("cmaes"), dict):
+            d["cmaes"] = CMAESConfig(**d["cmaes"])
+        if isinstance(d.get("reward_prior"), dict):
+            d["reward_prior"] = RewardPrior(**d["reward_prior"])
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+
+# Thesis chapter 4 settings (DESIGN.md table). MountainCar's reward model uses the seed code's
+# hand-set hyperparameters: a reward model fitted by LML on do-nothing data is confident that
+# the unexplored goal pays nothing, and the search stays at doing nothing (DESIGN.md).
+THESIS_CONFIGS: dict[str, BPSConfig] = {
+    "Pendulum-v1": BPSConfig(
+        env_id="Pendulum-v1", horizon=35, particles=30, features=50, reward_features=150
+    ),
+    "MountainCarContinuous-v0": BPSConfig(
+        env_id="MountainCarContinuous-v0",
+        episodes=3,
+        horizon=120,
+        particles=7,
+        features=50,
+        reward_features=50,
+        reward_inputs="sas",
+        reward_prior=RewardPrior(),
+    ),
+    "InvertedPendulumBulletEnv-v0": BPSConfig(
+        env_id="InvertedPendulumBulletEnv-v0",
+        horizon=150,
+        particles=7,
+        features=100,
+        shared_covariance=True,
+        reward_features=100,
+        reward_inputs="sas",
+    ),
+    "InvertedDoublePendulumBulletEnv-v0": BPSConfig(
+        env_id="InvertedDoublePendulumBulletEnv-v0",
+        horizon=150,
+        particles=7,
+        features=100,
+        shared_covariance=True,
+        reward_features=100,
+        reward_inputs="sas",
+    ),
+}
+
+
+def thesis_config(env_id: str, **overrides: Any) -> BPSConfig:
+    """The thesis settings for ``env_id`` (defaults for other ids), with ``overrides``."""
+    base = THESIS_CONFIGS.get(env_id, BPSConfig(env_id=env_id))
+    return base.replace(**overrides) if overrides else base

@@ -1,0 +1,227 @@
+"""Batched imagined rollouts: the fitness of thesis eq. 3.3 for a whole CMA-ES population.
+
+``evaluate(thetas (C, n), start_states (P, S)) -> (C,)``: the mean over P particles of the
+discounted return ``sum_t gamma^t r_t`` over H steps, with ``s_{t+1}`` sampled from the learned
+dynamics' predictive and, with belief tracking on, every particle's posterior updated with its
+own imagined transition at every step (thesis eq. 3.3). All C x P particles run as one batch:
+one batched matmul per policy layer and per model operation, a Python loop over the H steps
+only.
+
+Common random numbers: all candidates see the same start states and the same standard-normal
+draws (per step, group, particle), so that fitness differences come from the policies.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from bayes_policy_search.belief import BeliefEmbedding, TrackedPosterior
+from bayes_policy_search.models.regressor import BLRRegressor
+from bayes_policy_search.policy import PopulationPolicy
+
+RewardFn = Callable[[Tensor, Tensor, Tensor], Tensor]
+
+
+@dataclass(frozen=True)
+class RolloutNoise:
+    """Standard-normal draws shared by all candidates: ``dynamics (H, G, P, M)`` and
+    ``reward (H, G_r, P, M_r)`` (or None with a known reward)."""
+
+    dynamics: Tensor
+    reward: Tensor | None
+
+
+@dataclass
+class RolloutResult:
+    returns: Tensor  # (C,) mean discounted return over particles
+    particle_returns: Tensor  # (C, P)
+    states: Tensor | None = None  # (C, P, H + 1, S) when record=True
+    actions: Tensor | None = None  # (C, P, H, A)
+    rewards: Tensor | None = None  # (C, P, H)
+
+
+class RolloutEngine:
+    """Imagined rollouts under fitted models, batched over candidates x particles.
+
+    Args:
+        dynamics: fitted regressor of the next state from ``[s, a]`` (``delta`` or absolute).
+        policy: a :class:`~bayes_policy_search.policy.PopulationPolicy`.
+        horizon: H.
+        gamma: discount.
+        reward_model: fitted regressor of the reward from ``[s, a]`` (``reward_inputs="sa"``)
+            or ``[s, a, s']`` (``"sas"``); or None with ``reward_fn``.
+        reward_fn: known torch reward ``(s, a, s') -> r``.
+        sample_reward: sample the learned reward from its predictive (seed code) or use the mean.
+        track_belief: update every particle's posteriors at every step (thesis eq. 3.3); off,
+            every step predicts under the fitted posterior ("sans hyperstate").
+        embedding: the belief embedding fed to the policy, or None for a state-only policy.
+        state_low, state_high: optional bounds; imagined states are clipped to them (the env's
+            observation bounds, where finite).
+    """
+
+    def __init__(
+        self,
+        dynamics: BLRRegressor,
+        policy: PopulationPolicy,
+        *,
+        horizon: int,
+        gamma: float,
+        reward_model: BLRRegressor | None = None,
+        reward_fn: RewardFn | None = None,
+        reward_inputs: str = "sa",
+        sample_reward: bool = True,
+        track_belief: bool = True,
+        embedding: BeliefEmbedding | None = None,
+        state_low: Tensor | None = None,
+        state_high: Tensor | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if int(horizon) < 1:
+            raise ValueError(f"horizon must be >= 1, received {horizon}")
+        if not 0.0 < float(gamma) <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], received {gamma}")
+        if (reward_model is None) == (reward_fn is None):
+            raise ValueError("pass exactly one of reward_model (learned) or reward_fn (known)")
+        if reward_inputs not in ("sa", "sas"):
+            raise ValueError(f"reward_inputs must be 'sa' or 'sas', received {reward_inputs!r}")
+        if (embedding is None) != (policy.belief_dim == 0):
+            raise ValueError(
+                f"policy.belief_dim={policy.belief_dim} but embedding is "
+                f"{'None' if embedding is None else f'K={embedding.dim}'}: they must agree"
+            )
+        if embedding is not None and embedding.dim != policy.belief_dim:
+            raise ValueError(
+                f"embedding dim K={embedding.dim} != policy.belief_dim={policy.belief_dim}"
+            )
+        self.dynamics, self.policy = dynamics, policy
+        self.horizon, self.gamma = int(horizon), float(gamma)
+        self.reward_model, self.reward_fn = reward_model, reward_fn
+        self.reward_inputs = reward_inputs
+        self.sample_reward = bool(sample_reward)
+        self.track_belief = bool(track_belief)
+        self.embedding = embedding
+        self.dtype, self.device = dtype, torch.device(device)
+        self.state_dim = dynamics.out_dim
+        self.action_dim = dynamics.in_dim - dynamics.out_dim
+        kw = {"dtype": dtype, "device": self.device}
+        self.state_low = None if state_low is None else torch.as_tensor(state_low).to(**kw)
+        self.state_high = None if state_high is None else torch.as_tensor(state_high).to(**kw)
+        self.discounts = self.gamma ** torch.arange(self.horizon, **kw)
+
+    # ------------------------------------------------------------------ noise
+    def draw_noise(self, num_particles: int, generator: torch.Generator) -> RolloutNoise:
+        """Standard-normal draws for one generation (common random numbers)."""
+        H, P = self.horizon, int(num_particles)
+        d = self.dynamics
+        dyn = torch.randn(
+            H, d.num_groups, P, d.targets_per_group, generator=generator, dtype=torch.float64
+        )
+        rew = None
+        if self.reward_model is not None:
+            r = self.reward_model
+            rew = torch.randn(
+                H, r.num_groups, P, r.targets_per_group, generator=generator, dtype=torch.float64
+            )
+        return RolloutNoise(dyn, rew)
+
+    # ------------------------------------------------------------------ evaluate
+    @torch.no_grad()
+    def evaluate(
+        self,
+        thetas: Tensor,
+        start_states: Tensor,
+        noise: RolloutNoise,
+        *,
+        record: bool = False,
+    ) -> RolloutResult:
+        """Fitness of C candidates: ``thetas (C, n)``, ``start_states (P, S)``."""
+        thetas = torch.as_tensor(thetas)
+        if thetas.dim() != 2 or thetas.shape[1] != self.policy.num_params:
+            raise ValueError(
+                f"thetas must be (C, n={self.policy.num_params}), received {tuple(thetas.shape)}"
+            )
+        if start_states.dim() != 2 or start_states.shape[1] != self.state_dim:
+            raise ValueError(
+                f"start_states must be (P, S={self.state_dim}), received "
+                f"{tuple(start_states.shape)}"
+            )
+        C, P, H = thetas.shape[0], start_states.shape[0], self.horizon
+        if noise.dynamics.shape[0] != H or noise.dynamics.shape[2] != P:
+            raise ValueError(
+                f"noise was drawn for H={noise.dynamics.shape[0]}, P={noise.dynamics.shape[2]}; "
+                f"this rollout has H={H}, P={P}"
+            )
+        B = C * P
+        kw = {"dtype": self.dtype, "device": self.device}
+        pdtype = self.policy.get_flat().dtype
+        thetas = thetas.to(dtype=pdtype, device=self.device)
+        cap = H if self.track_belief else 0
+        dyn = TrackedPosterior(self.dynamics, B, capacity=cap, track=self.track_belief, **kw)
+        beliefs = [dyn]
+        rew = None
+        if self.reward_model is not None:
+            rew = TrackedPosterior(
+                self.reward_model, B, capacity=cap, track=self.track_belief, **kw
+            )
+            beliefs.append(rew)
+        dyn_eps = noise.dynamics.to(**kw)
+        rew_eps = None if noise.reward is None else noise.reward.to(**kw)
+
+        s = start_states.to(**kw).unsqueeze(0).expand(C, P, self.state_dim).reshape(B, -1)
+        total = torch.zeros(B, **kw)
+        if record:
+            states = [s.reshape(C, P, -1)]
+            actions, rewards = [], []
+        for t in range(H):
+            e = None
+            if self.embedding is not None:
+                e = self.embedding(beliefs).reshape(C, P, -1).to(pdtype)
+            a = self.policy.population_forward(thetas, s.reshape(C, P, -1).to(pdtype), e)
+            a = a.reshape(B, -1).to(self.dtype)
+            x = torch.cat([s, a], dim=-1)
+            # dynamics: predict, sample s' from the predictive, BayesUpdate (thesis eq. 3.3)
+            phi = dyn.features(x)
+            mean, quad, g = dyn.predict(phi)
+            eps = _expand_noise(dyn_eps[t], C)
+            y = dyn.sample(mean, quad, eps)
+            dyn.observe(g, quad, mean, y)
+            s_next = self.dynamics.outputs(x, self.dynamics.ungrouped(y))
+            if self.state_low is not None:
+                s_next = torch.maximum(torch.minimum(s_next, self.state_high), self.state_low)
+            # reward
+            if rew is not None:
+                xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
+                phi_r = rew.features(xr)
+                mean_r, quad_r, g_r = rew.predict(phi_r)
+                if self.sample_reward:
+                    y_r = rew.sample(mean_r, quad_r, _expand_noise(rew_eps[t], C))
+                else:
+                    y_r = mean_r
+                rew.observe(g_r, quad_r, mean_r, y_r)
+                r = self.reward_model.outputs(xr, self.reward_model.ungrouped(y_r)).squeeze(-1)
+            else:
+                r = self.reward_fn(s, a, s_next)
+            total = total + self.discounts[t] * r
+            if record:
+                states.append(s_next.reshape(C, P, -1))
+                actions.append(a.reshape(C, P, -1))
+                rewards.append(r.reshape(C, P))
+            s = s_next
+        per_particle = total.reshape(C, P)
+        result = RolloutResult(per_particle.mean(-1), per_particle)
+        if record:
+            result.states = torch.stack(states, 2)
+            result.actions = torch.stack(actions, 2)
+            result.rewards = torch.stack(rewards, 2)
+        return result
+
+
+def _expand_noise(eps: Tensor, C: int) -> Tensor:
+    """``(G, P, M) -> (G, C * P, M)``: the same draws for every candidate."""
+    G, P, M = eps.shape
+    return eps.unsqueeze(1).expand(G, C, P, M).reshape(G, C * P, M)

@@ -1,0 +1,155 @@
+"""Train Bayesian policy search on a gymnasium task.
+
+    python scripts/train.py --env Pendulum-v1
+    python scripts/train.py --env MountainCarContinuous-v0 --episodes 3 --reward known
+
+Each run gets its own directory ``{logdir}/{env}__bps__{seed}__{time}`` with ``config.json``,
+the TensorBoard events (``tensorboard --logdir runs``) and the final agent ``agent.pt``, which
+is reloaded and evaluated once at the end to prove the checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agents.bps import BayesPolicySearchAgent
+from bayes_policy_search.config import thesis_config
+from bayes_policy_search.envs import make_env
+from bayes_policy_search.evaluation import evaluate
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--env", default="Pendulum-v1", help="gymnasium id (default Pendulum-v1)")
+    p.add_argument("--episodes", type=int, help="real episodes in total, the random one included")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--logdir", default="runs", help="parent directory of run directories")
+    p.add_argument("--device", default="cpu", help="device of the rollouts (cpu, cuda)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: on small shared machines 2 threads were "
+        "seen to run much slower; see BENCHMARKS.md)",
+    )
+    p.add_argument("--horizon", type=int, help="H, imagined steps")
+    p.add_argument("--particles", type=int, help="P, Monte Carlo particles")
+    p.add_argument("--features", type=int, help="D, random features per dynamics output")
+    p.add_argument("--reward-features", type=int, help="D of the learned reward model")
+    p.add_argument("--popsize", type=int, help="CMA-ES population size")
+    p.add_argument("--generations", type=int, help="CMA-ES generations per epoch")
+    p.add_argument("--sigma0", type=float, help="CMA-ES initial step size")
+    p.add_argument(
+        "--no-belief-tracking",
+        action="store_true",
+        help="do not update particle posteriors in rollouts (thesis 'sans hyperstate')",
+    )
+    p.add_argument("--no-belief-input", action="store_true", help="policy sees the state only")
+    p.add_argument("--reward", choices=["learned", "known"], help="reward model (default learned)")
+    p.add_argument("--rollout-dtype", choices=["float32", "float64"])
+    p.add_argument("--eval-episodes", type=int, help="evaluation episodes after each episode")
+    p.add_argument("--quiet", action="store_true", help="no console progress")
+    return p.parse_args(argv)
+
+
+def build_config(args: argparse.Namespace):
+    overrides = {
+        "episodes": args.episodes,
+        "horizon": args.horizon,
+        "particles": args.particles,
+        "features": args.features,
+        "reward_features": args.reward_features,
+        "reward": args.reward,
+        "rollout_dtype": args.rollout_dtype,
+        "eval_episodes": args.eval_episodes,
+    }
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    if args.no_belief_tracking:
+        overrides["belief_tracking"] = False
+    if args.no_belief_input:
+        overrides["belief_input"] = False
+    config = thesis_config(args.env, **overrides)
+    cm = {"popsize": args.popsize, "generations": args.generations, "sigma0": args.sigma0}
+    cm = {k: v for k, v in cm.items() if v is not None}
+    if cm:
+        config = config.replace(cmaes=type(config.cmaes)(**{**config.cmaes.__dict__, **cm}))
+    return config
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads < 1:
+        raise SystemExit(f"--threads must be >= 1, received {args.threads}")
+    torch.set_num_threads(args.threads)
+    try:
+        config = build_config(args)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    try:
+        make_env(args.env).close()  # a clear error for a bad id before anything is written
+    except (ValueError, ImportError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    run_dir = Path(args.logdir) / f"{args.env}__bps__{args.seed}__{int(time.time())}"
+    run_dir.mkdir(parents=True, exist_ok=False)
+    (run_dir / "config.json").write_text(config.to_json())
+    t0 = time.perf_counter()
+
+    def progress(event: str, info: dict) -> None:
+        if args.quiet or event != "episode":
+            return
+        parts = [f"episode {info['episode']:3d}", f"return {info['return']:9.2f}"]
+        if "eval/mean_return" in info:
+            parts.append(f"eval {info['eval/mean_return']:9.2f}")
+        if "rollout/imagined_return_H" in info:
+            parts.append(
+                f"imagined(H) {info['rollout/imagined_return_H']:8.2f}"
+                f" real(H) {info['rollout/real_return_H']:8.2f}"
+            )
+        parts.append(f"{time.perf_counter() - t0:6.1f}s")
+        print("  ".join(parts), flush=True)
+
+    try:
+        agent = BayesPolicySearchAgent(
+            args.env,
+            config,
+            seed=args.seed,
+            device=args.device,
+            tensorboard_log=run_dir,
+            callback=progress,
+        )
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    if not args.quiet:
+        print(f"run dir {run_dir}", flush=True)
+    agent.learn()
+    path = run_dir / "agent.pt"
+    agent.save(path)
+    reloaded = BayesPolicySearchAgent.load(path)
+    res = evaluate(reloaded, reloaded.env, episodes=max(1, config.eval_episodes))
+    summary = {
+        "run_dir": os.fspath(run_dir),
+        "episodes": agent.num_episodes,
+        "reloaded_eval_mean_return": res.mean,
+        "wall_s": time.perf_counter() - t0,
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if not args.quiet:
+        print(
+            f"saved {path}; reloaded agent: eval mean return {res.mean:.2f} "
+            f"over {len(res.returns)} episodes; {summary['wall_s']:.1f}s",
+            flush=True,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

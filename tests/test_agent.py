@@ -1,0 +1,213 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+from agents import BayesPolicySearchAgent
+from bayes_policy_search.config import BPSConfig, thesis_config
+from bayes_policy_search.evaluation import evaluate
+from bayes_policy_search.optim.cmaes import CMAESConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny(env_id="Pendulum-v1", **kw) -> BPSConfig:
+    base = dict(
+        episodes=2,
+        horizon=5,
+        particles=3,
+        features=8,
+        reward_features=8,
+        fit_iterations=5,
+        max_episode_steps=25,
+        eval_episodes=1,
+        eval_particles=4,
+        cmaes=CMAESConfig(popsize=4, generations=2),
+    )
+    base.update(kw)
+    return thesis_config(env_id, **base)
+
+
+def test_learn_predict_save_load_round_trip(tmp_path):
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(), seed=3, tensorboard_log=tmp_path / "tb")
+    assert agent.learn() is agent
+    assert agent.num_episodes == 2 and len(agent.history) == 2
+    obs = np.array([0.3, -0.9, 0.5], dtype=np.float32)
+    a, state = agent.predict(obs)
+    assert state is None and a.shape == (1,) and -2 <= a[0] <= 2
+    agent.save(tmp_path / "agent.pt")
+    loaded = BayesPolicySearchAgent.load(tmp_path / "agent.pt")
+    batch = np.random.RandomState(0).uniform(-1, 1, size=(7, 3))
+    assert np.array_equal(agent.predict(batch)[0], loaded.predict(batch)[0])
+    x = torch.as_tensor(np.random.RandomState(1).uniform(-1, 1, size=(5, 4)))
+    m1, v1 = agent.dynamics.predict(x)
+    m2, v2 = loaded.dynamics.predict(x)
+    assert torch.equal(m1, m2) and torch.equal(v1, v2)
+    # loading continues where it stopped: one more episode runs
+    loaded.learn(3)
+    assert loaded.num_episodes == 3
+
+
+def test_same_seed_same_returns():
+    runs = []
+    for _ in range(2):
+        agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=11).learn()
+        runs.append([h["return"] for h in agent.history])
+    assert runs[0] == runs[1]
+
+
+def test_known_reward_and_ablations_run():
+    for kw in (dict(reward="known"), dict(belief_tracking=False), dict(belief_input=False)):
+        agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0, **kw), seed=0)
+        agent.learn()
+        assert np.isfinite(agent.history[-1]["return"])
+
+
+def test_sb3_evaluate_policy_accepts_agent():
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=0).learn()
+    env = gymnasium.wrappers.TimeLimit(gymnasium.make("Pendulum-v1").unwrapped, 25)
+    mean, std = evaluate_policy(agent, env, n_eval_episodes=2)
+    assert np.isfinite(mean) and np.isfinite(std)
+
+
+def test_harness_reports_fixed_seed_returns():
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=0).learn()
+    r1 = evaluate(agent, agent.env, episodes=2, max_steps=25)
+    r2 = evaluate(agent, agent.env, episodes=2, max_steps=25)
+    assert r1.returns == r2.returns and len(r1.returns) == 2
+
+
+@pytest.mark.parametrize(
+    ("env", "config", "match"),
+    [
+        ("CartPole-v1", None, "Box"),
+        ("Pendulum-v2", None, "Pendulum-v1"),
+    ],
+)
+def test_bad_env(env, config, match):
+    with pytest.raises(ValueError, match=match):
+        BayesPolicySearchAgent(env, config)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("horizon", 0),
+        ("particles", 0),
+        ("features", 0),
+        ("episodes", 0),
+        ("gamma", 1.5),
+        ("reward", "magic"),
+        ("random_episodes", 9),
+    ],
+)
+def test_bad_config_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        thesis_config("Pendulum-v1", **{field: value})
+
+
+def test_bad_popsize():
+    with pytest.raises(ValueError, match="popsize"):
+        CMAESConfig(popsize=0)
+
+
+def test_known_reward_without_reward_fn_is_refused():
+    env = gymnasium.make("MountainCarContinuous-v0")
+    env.spec = None  # an env the library knows nothing about
+    with pytest.raises(ValueError, match="reward_fn"):
+        BayesPolicySearchAgent(env, tiny("MountainCarContinuous-v0", reward="known"))
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    bad = tmp_path / "agent.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ValueError, match="not a readable"):
+        BayesPolicySearchAgent.load(bad)
+    with pytest.raises(FileNotFoundError):
+        BayesPolicySearchAgent.load(tmp_path / "missing.pt")
+
+
+def test_nan_observation_in_predict():
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny())
+    with pytest.raises(ValueError, match="NaN"):
+        agent.predict(np.array([np.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="S=3"):
+        agent.predict(np.zeros(4))
+
+
+def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
+    cmd = [
+        sys.executable,
+        str(ROOT / "scripts" / "train.py"),
+        "--env",
+        "Pendulum-v1",
+        "--episodes",
+        "2",
+        "--horizon",
+        "4",
+        "--particles",
+        "2",
+        "--features",
+        "6",
+        "--reward-features",
+        "6",
+        "--popsize",
+        "4",
+        "--generations",
+        "2",
+        "--eval-episodes",
+        "1",
+        "--logdir",
+        str(tmp_path),
+        "--quiet",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (run_dir,) = list(tmp_path.iterdir())
+    assert json.loads((run_dir / "config.json").read_text())["horizon"] == 4
+    assert (run_dir / "agent.pt").is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in (
+        "rollout/episode_return",
+        "eval/mean_return",
+        "model/dynamics_nll",
+        "cmaes/best_fitness",
+        "time/fit_s",
+        "rollout/imagined_return_H",
+    ):
+        assert tag in tags, tags
+    assert [e.step for e in acc.Scalars("eval/mean_return")] == [1, 2]
+
+
+def test_train_script_bad_env_message(tmp_path):
+    cmd = [
+        sys.executable,
+        str(ROOT / "scripts" / "train.py"),
+        "--env",
+        "Pendulum-v9",
+        "--logdir",
+        str(tmp_path),
+        "--quiet",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "Pendulum-v1" in proc.stderr
+
+
+@pytest.mark.slow
+def test_pendulum_reaches_minus_200_within_4_episodes():
+    agent = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", episodes=4), seed=0)
+    agent.learn()
+    assert max(h["eval/mean_return"] for h in agent.history) >= -200

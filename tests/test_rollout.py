@@ -1,0 +1,204 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bayes_policy_search.belief import BeliefEmbedding, TrackedPosterior
+from bayes_policy_search.models import BLRRegressor, blr
+from bayes_policy_search.policy import MLPPolicy
+from bayes_policy_search.rollout import RolloutEngine
+
+f64 = torch.float64
+S, A = 2, 1
+
+
+def _fitted_models(shared=False, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(60, S + A, generator=g, dtype=f64)
+    s_next = (
+        x[:, :S] + 0.1 * torch.sin(x[:, 1:3]) + 0.05 * torch.randn(60, S, generator=g, dtype=f64)
+    )
+    r = -(x[:, :1] ** 2) + 0.1 * torch.randn(60, 1, generator=g, dtype=f64)
+    dyn = BLRRegressor(S + A, S, 12, delta=True, shared_covariance=shared, seed=seed)
+    dyn.fit(x, s_next, iterations=10)
+    rew = BLRRegressor(S + A, 1, 9, seed=seed + 1)
+    rew.fit(x, r, iterations=10)
+    return dyn, rew
+
+
+def _policy(belief_dim, seed=0):
+    return MLPPolicy(
+        S,
+        A,
+        torch.tensor([-2.0]),
+        torch.tensor([2.0]),
+        belief_dim=belief_dim,
+        hidden=(5,),
+        generator=torch.Generator().manual_seed(seed),
+    )
+
+
+def _reference(dyn, rew, policy, emb, theta, s0, noise, H, gamma, track):
+    """A slow, obvious rollout: one particle at a time, Cholesky posteriors via blr.update."""
+    policy = _policy(policy.belief_dim)
+    policy.set_flat(theta)
+    out = []
+    for p in range(s0.shape[0]):
+        posts = [dyn.posterior, rew.posterior]
+        w0 = [blr.posterior_mean(q) for q in posts]
+        a0inv = [torch.cholesky_inverse(q.chol) for q in posts]
+        s = s0[p]
+        ret = 0.0
+        for t in range(H):
+            e = None
+            if emb is not None:
+                pre = torch.zeros(emb.dim, dtype=f64)
+                for i, q in enumerate(posts):
+                    dw = (blr.posterior_mean(q) - w0[i]).reshape(-1)
+                    pre = pre + dw @ emb.mean_proj[i]
+                    if t > 0 and track:
+                        diff = a0inv[i] - torch.cholesky_inverse(q.chol)  # (G, D, D)
+                        d = emb.cov_dirs[i]  # (G, D, K)
+                        red = torch.einsum("gdk,gde,gek->gk", d, diff, d)
+                        red = red / a0inv[i].diagonal(dim1=-2, dim2=-1).sum(-1)[:, None]
+                        pre = pre + red.reshape(-1) @ emb.cov_proj[i]
+                e = torch.tanh(pre)
+            a = policy(s, e)
+            x = torch.cat([s, a])
+            new_posts = []
+            # dynamics
+            phi = dyn.phi(dyn.normalize_inputs(x))  # (G, D)
+            mean, var = blr.predict(posts[0], phi.unsqueeze(-2))  # (G, 1, M), (G, 1)
+            y = mean[:, 0] + var.sqrt() * noise.dynamics[t, :, p]  # (G, M)
+            new_posts.append(blr.update(posts[0], phi, y) if track else posts[0])
+            s_next = dyn.outputs(x, dyn.ungrouped(y))
+            phi_r = rew.phi(rew.normalize_inputs(x))
+            mean_r, var_r = blr.predict(posts[1], phi_r.unsqueeze(-2))
+            y_r = mean_r[:, 0] + var_r.sqrt() * noise.reward[t, :, p]
+            new_posts.append(blr.update(posts[1], phi_r, y_r) if track else posts[1])
+            r = rew.outputs(x, rew.ungrouped(y_r))[0]
+            ret = ret + gamma**t * r
+            posts = new_posts
+            s = s_next
+        out.append(ret)
+    return torch.stack(out).mean()
+
+
+@pytest.mark.parametrize("track", [True, False])
+@pytest.mark.parametrize("belief_input", [True, False])
+@pytest.mark.parametrize("shared", [False, True])
+def test_batched_engine_equals_per_particle_loop(track, belief_input, shared):
+    dyn, rew = _fitted_models(shared)
+    K = 3 if belief_input else 0
+    policy = _policy(K)
+    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5)) if K else None
+    H, P, C = 6, 4, 3
+    eng = RolloutEngine(
+        dyn, policy, horizon=H, gamma=0.9, reward_model=rew, embedding=emb, track_belief=track
+    )
+    gen = torch.Generator().manual_seed(1)
+    thetas = torch.randn(C, policy.num_params, generator=gen, dtype=f64)
+    s0 = torch.randn(P, S, generator=gen, dtype=f64)
+    noise = eng.draw_noise(P, gen)
+    res = eng.evaluate(thetas, s0, noise)
+    for c in range(C):
+        ref = _reference(dyn, rew, policy, emb, thetas[c], s0, noise, H, 0.9, track)
+        torch.testing.assert_close(res.returns[c], ref, rtol=1e-10, atol=1e-10)
+
+
+def test_tracking_off_equals_fixed_posterior_predictions():
+    dyn, rew = _fitted_models()
+    policy = _policy(0)
+    eng = RolloutEngine(
+        dyn, policy, horizon=5, gamma=1.0, reward_model=rew, track_belief=False, sample_reward=False
+    )
+    gen = torch.Generator().manual_seed(2)
+    theta = torch.randn(1, policy.num_params, generator=gen, dtype=f64)
+    s0 = torch.randn(3, S, generator=gen, dtype=f64)
+    noise = eng.draw_noise(3, gen)
+    res = eng.evaluate(theta, s0, noise, record=True)
+    policy.set_flat(theta[0])
+    for t in range(5):
+        s = res.states[0, :, t]
+        a = policy(s)
+        mean, var = dyn.predict(torch.cat([s, a], -1))
+        expect = mean + var.sqrt() * noise.dynamics[t, :, :, 0].T
+        torch.testing.assert_close(res.states[0, :, t + 1], expect)
+        torch.testing.assert_close(
+            res.rewards[0, :, t], rew.predict(torch.cat([s, a], -1))[0][:, 0]
+        )
+
+
+def test_one_tracked_step_equals_refit_with_the_hypothetical_point():
+    dyn, _ = _fitted_models()
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(4, S + A, generator=g, dtype=f64)
+    tp = TrackedPosterior(dyn, 4, capacity=2)
+    phi = tp.features(x)
+    mean, quad, gvec = tp.predict(phi)
+    y = tp.sample(mean, quad, torch.randn(mean.shape, generator=g, dtype=f64))
+    tp.observe(gvec, quad, mean, y)
+    x2 = torch.randn(4, S + A, generator=g, dtype=f64)
+    m2, q2, _ = tp.predict(tp.features(x2))
+    for b in range(4):
+        refit = blr.update(dyn.posterior, dyn.phi(dyn.normalize_inputs(x[b])), y[:, b])
+        phi2 = dyn.phi(dyn.normalize_inputs(x2[b])).unsqueeze(-2)
+        mr, vr = blr.predict(refit, phi2)
+        torch.testing.assert_close(m2[:, b], mr[:, 0])
+        torch.testing.assert_close(dyn.noise_var * (1 + q2[:, b]), vr[:, 0])
+
+
+def test_common_random_numbers_duplicate_candidate_identical_fitness():
+    dyn, rew = _fitted_models()
+    policy = _policy(3)
+    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(0))
+    eng = RolloutEngine(dyn, policy, horizon=8, gamma=0.99, reward_model=rew, embedding=emb)
+    gen = torch.Generator().manual_seed(4)
+    th = torch.randn(3, policy.num_params, generator=gen, dtype=f64)
+    thetas = torch.stack([th[0], th[1], th[0], th[2]])
+    res = eng.evaluate(thetas, torch.randn(5, S, generator=gen, dtype=f64), eng.draw_noise(5, gen))
+    assert res.returns[0] == res.returns[2]
+    assert res.returns[0] != res.returns[1]
+
+
+def test_embedding_identical_for_identical_posteriors_changes_after_update_bounded():
+    dyn, rew = _fitted_models()
+    emb = BeliefEmbedding([dyn, rew], 4, torch.Generator().manual_seed(0))
+    beliefs = [TrackedPosterior(m, 3, capacity=1) for m in (dyn, rew)]
+    e0 = emb(beliefs)
+    assert torch.equal(e0, torch.zeros(3, 4, dtype=f64))
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(3, S + A, generator=g, dtype=f64)
+    x[1] = x[0]
+    for b in beliefs:
+        phi = b.features(x)
+        mean, quad, gv = b.predict(phi)
+        y = mean + 3.0
+        b.observe(gv, quad, mean, y)
+    e1 = emb(beliefs)
+    assert torch.equal(e1[0], e1[1])
+    assert not torch.allclose(e1[0], e0[0])
+    assert (e1.abs() < 1).all()
+
+
+def test_engine_rejects_bad_arguments():
+    dyn, rew = _fitted_models()
+    policy = _policy(0)
+    with pytest.raises(ValueError, match="horizon"):
+        RolloutEngine(dyn, policy, horizon=0, gamma=0.9, reward_model=rew)
+    with pytest.raises(ValueError, match="exactly one"):
+        RolloutEngine(dyn, policy, horizon=3, gamma=0.9)
+    with pytest.raises(ValueError, match="belief_dim"):
+        RolloutEngine(dyn, _policy(2), horizon=3, gamma=0.9, reward_model=rew)
+    eng = RolloutEngine(dyn, policy, horizon=3, gamma=0.9, reward_model=rew)
+    gen = torch.Generator().manual_seed(0)
+    with pytest.raises(ValueError, match="thetas"):
+        eng.evaluate(
+            torch.zeros(2, 3, dtype=f64), torch.zeros(4, S, dtype=f64), eng.draw_noise(4, gen)
+        )
+    with pytest.raises(ValueError, match="start_states"):
+        eng.evaluate(
+            torch.zeros(2, policy.num_params, dtype=f64),
+            torch.zeros(4, 5, dtype=f64),
+            eng.draw_noise(4, gen),
+        )
