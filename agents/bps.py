@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bayes_policy_search.belief import BeliefEmbedding, TrackedPosterior
+from bayes_policy_search.belief import BeliefEmbedding, DenseBelief
 from bayes_policy_search.config import BPSConfig, thesis_config
 from bayes_policy_search.envs import (
     ShapedRewardWrapper,
@@ -166,7 +166,7 @@ class BayesPolicySearchAgent:
         self.logger = Logger(tensorboard_log) if tensorboard_log is not None else None
         if self.logger is not None:
             self.logger.text("hyperparameters", config.to_json())
-        self._live: list[TrackedPosterior] | None = None
+        self._live: list[DenseBelief] | None = None
         self._fitted = False
 
     # ------------------------------------------------------------------ public surface
@@ -223,7 +223,7 @@ class BayesPolicySearchAgent:
         if not self._fitted:
             self._live = None
             return
-        self._live = [TrackedPosterior(m, 1, capacity=None) for m in self._models()]
+        self._live = [DenseBelief(m) for m in self._models()]
 
     def observe(self, s: np.ndarray, a: np.ndarray, r: float, s_next: np.ndarray) -> None:
         """BayesUpdate of the live belief with a real transition (Algorithm 2, lines 8-11)."""
@@ -239,9 +239,8 @@ class BayesPolicySearchAgent:
             r_t = torch.tensor([[float(r)]], dtype=torch.float64)
             targets.append((xr, self.reward_model, self.reward_model.targets(xr, r_t)))
         with torch.no_grad():
-            for belief, (xi, model, t) in zip(self._live, targets):
-                mean, quad, g = belief.predict(belief.features(xi))
-                belief.observe(g, quad, mean, model.grouped(t))
+            for belief, (xi, _model, t) in zip(self._live, targets):
+                belief.observe_raw(xi[0], t[0])
 
     # ------------------------------------------------------------------ Algorithm 2
     def _models(self) -> list[BLRRegressor]:

@@ -3,31 +3,50 @@
 Every Monte Carlo particle of a rollout carries its own posterior over the weights of each
 regressor (its "information state" ``x`` in thesis eq. 3.3) and updates it with the transition
 it has just imagined (``BayesUpdate``). All particles start from the fitted posterior, with
-precision ``A_0``. After ``t`` updates with features ``phi_j`` the inverse precision is, by
-repeated Sherman-Morrison,
+precision ``A_0 = L_0 L_0^T``.
 
-    A_t^-1 = A_0^-1 - sum_j u_j u_j^T,   u_j = A_{j-1}^-1 phi_j / sqrt(1 + phi_j^T A_{j-1}^-1 phi_j)
+**Rollouts** (:class:`TrackedPosterior`) work in whitened coordinates ``psi = L_0^-1 phi``, in
+which the fitted precision is the identity. After ``t`` updates with ``Psi_t = [psi_1..psi_t]``
+(D x t) the precision is ``I + Psi_t Psi_t^T`` and, by the Woodbury identity, for a new ``psi``
 
-so ``A_t^-1 phi = A_0^-1 phi - U_t (U_t^T phi)``: one GEMM against the shared ``A_0^-1`` plus
-O(t D) per particle, and no D x D matrix per particle (memory O(H D) per particle). The mean
-follows the recursive least-squares form of the same update,
-``w_t = w_{t-1} + A_{t-1}^-1 phi (y - phi^T w_{t-1}) / (1 + phi^T A_{t-1}^-1 phi)``. This is
-algebraically the posterior that :func:`bayes_policy_search.models.blr.update` computes with a
-Cholesky factor; tests check the two agree.
+    phi^T A_t^-1 phi = |psi|^2 - |c|^2,   c = L_K^-1 Psi_t^T psi,   L_K L_K^T = I + Psi_t^T Psi_t
 
-A :class:`TrackedPosterior` is rollout-local state: it is created from a fitted regressor and
-mutated in place step by step (into preallocated buffers, for speed); the regressor itself is
-never touched.
+where ``L_K`` is the Cholesky factor of a t x t matrix that is >= I, grown by one row per update
+(the new row is ``[c^T, sqrt(1 + phi^T A_t^-1 phi)]``). Only ``L_K^-1`` is stored (its norm is
+<= 1, so applying it is stable); the mean is ``psi^T (v_0 + sum_j u_j beta_j) = psi^T v_0 +
+c^T beta`` with ``beta_j = (y_j - mean_j) / sqrt(1 + quad_j)``. Per particle and step this costs
+one pass over the O(t D) history plus O(t^2), with no D x D matrix per particle (memory
+O(H D + H^2) per particle). It is the Cholesky rank-one update of thesis 3.3 carried out in the
+t-dimensional dual space: a Sherman-Morrison recursion on ``A^-1`` instead (tried first) lost
+positive definiteness in float32 within 20 steps and blew up.
+
+**Real episodes** (:class:`DenseBelief`, one particle) keep the full Cholesky factor and use
+:func:`bayes_policy_search.models.blr.update` (thesis 3.3), O(D^2) per step whatever the episode
+length. Tests check both against a refit.
+
+Both are rollout-local state built from a fitted regressor and mutated step by step; the
+regressor itself is never touched.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
+from bayes_policy_search.models import blr
 from bayes_policy_search.models.regressor import BLRRegressor
+
+
+class Prediction(NamedTuple):
+    """What :meth:`TrackedPosterior.predict` computed, for :meth:`TrackedPosterior.observe`."""
+
+    mean: Tensor  # (G, B, M) predictive mean of the normalised targets
+    quad: Tensor  # (G, B) phi^T A_t^-1 phi; predictive variance is noise_var (1 + quad)
+    psi: Tensor  # (G, B, D) whitened features
+    coef: Tensor | None  # (G, B, t) c = L_K^-1 Psi_t^T psi, None before any update
 
 
 class TrackedPosterior:
@@ -39,8 +58,7 @@ class TrackedPosterior:
     Args:
         model: a fitted regressor; its posterior is the common starting point.
         batch: B, the number of particles (e.g. ``C * P``).
-        capacity: the most updates this state will take (the horizon); ``None`` grows the
-            history as needed (slower; for the agent's belief in a real episode).
+        capacity: the most updates this state will take (the horizon H).
         track: if False, :meth:`observe` is a no-op (the thesis's "sans hyperstate" ablation).
     """
 
@@ -49,166 +67,195 @@ class TrackedPosterior:
         model: BLRRegressor,
         batch: int,
         *,
-        capacity: int | None,
+        capacity: int,
         track: bool = True,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
     ) -> None:
         post = model._require_posterior()
-        self.model = model
-        self.batch = int(batch)
-        self.track = bool(track)
+        self.batch, self.track = int(batch), bool(track)
         self.dtype, self.device = dtype, torch.device(device)
         kw = {"dtype": dtype, "device": self.device}
-        G, D = model.num_groups, model.num_features
-        self.num_groups, self.num_features = G, D
-        self.a0_inv = torch.cholesky_inverse(post.chol).to(**kw)  # (G, D, D)
-        w0 = torch.cholesky_solve(post.phi_t_y, post.chol).to(**kw)  # (G, D, M)
-        self.w0 = w0
-        self.w = w0.unsqueeze(1).expand(G, self.batch, *w0.shape[1:]).clone()  # (G, B, D, M)
-        self.noise_var = post.noise_var.to(**kw)  # (G,)
-        self.trace0 = self.a0_inv.diagonal(dim1=-2, dim2=-1).sum(-1)  # (G,)
-        # features, precomputed in the rollout dtype
+        G, D, M = model.num_groups, model.num_features, model.targets_per_group
+        self.num_groups, self.num_features, self.num_targets = G, D, M
+        chol = post.chol.detach()
+        eye = torch.eye(D, dtype=chol.dtype, device=chol.device).expand(G, D, D)
+        whiten = torch.linalg.solve_triangular(chol, eye, upper=False)  # L_0^-1, in float64
+        self.whiten = whiten.to(**kw)  # (G, D, D)
+        self.whiten_t = self.whiten.transpose(-1, -2).contiguous()
+        v0 = torch.linalg.solve_triangular(chol, post.phi_t_y.detach(), upper=False)
+        self.v0 = v0.to(**kw)  # (G, D, M): whitened mean L_0^T w_N = L_0^-1 Phi^T y
+        self.noise_var = post.noise_var.detach().to(**kw)  # (G,)
+        self.trace0 = whiten.pow(2).sum((-2, -1)).to(**kw)  # tr(A_0^-1) = |L_0^-1|_F^2
         feats = model.features
-        self.freq_t = feats.scaled_frequencies().detach().to(**kw).transpose(-1, -2)  # (G, in, D)
+        self.freq_t = feats.scaled_frequencies().detach().to(**kw).transpose(-1, -2)  # (G,in,D)
         self.phase = feats.phase.to(**kw).unsqueeze(1)  # (G, 1, D)
         self.amp = (feats.signal_std.detach() * math.sqrt(2.0 / D)).to(**kw)[:, None, None]
-        self.x_mean = model.x_mean.to(**kw)
-        self.x_std = model.x_std.to(**kw)
-        self.capacity = capacity
-        cap = capacity if capacity is not None else 0
-        # history u_j stored D-major, (G, B, D, t): the products below are then (1 x D)(D x t)
-        # and (D x t)(t x 1) batched matmuls, which run far faster than the t-major layout
-        self.U = torch.zeros(G, self.batch, D, cap, **kw)
+        self.x_mean, self.x_std = model.x_mean.to(**kw), model.x_std.to(**kw)
+        self.capacity = int(capacity) if self.track else 0
+        H, B = self.capacity, self.batch
+        self.psi_hist = torch.zeros(G, B, D, H, **kw)  # Psi_t, D-major for (1 x D)(D x t)
+        self.linv = torch.zeros(G, B, H, H, **kw)  # L_K^-1, lower triangular
+        self.beta = torch.zeros(G, B, H, M, **kw)
         self.steps = 0
-        self.cov_directions: Tensor | None = None  # (G, D, K), set by BeliefEmbedding
+        # embedding statistics (see BeliefEmbedding), registered before the first update
+        self.probes: Tensor | None = None  # (G, D, M * K + K) whitened probe directions
+        self.probe_hist: Tensor | None = None  # (G, B, H, M * K + K): probes^T u_j
+        self.mean_acc: Tensor | None = None  # (G, B, K): probes^T (v_t - v_0)
         self.cov_acc: Tensor | None = None  # (G, B, K): sum_j (r_k^T u_j)^2
+        self.embed_dim = 0
 
     # ------------------------------------------------------------------ per step
     def features(self, x: Tensor) -> Tensor:
-        """Raw inputs ``x (B, in_dim) -> phi (G, B, D)`` (normalisation included)."""
+        """Whitened features of raw inputs: ``x (B, in_dim) -> psi (G, B, D)``."""
         xn = (x - self.x_mean) / self.x_std
-        return self.amp * torch.cos(xn @ self.freq_t + self.phase)
+        phi = self.amp * torch.cos(xn @ self.freq_t + self.phase)
+        return phi @ self.whiten_t  # psi = L_0^-1 phi
 
-    def predict(self, phi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Predictive at ``phi (G, B, D)`` under each particle's current posterior.
+    def predict(self, psi: Tensor) -> Prediction:
+        """Predictive at whitened features ``psi (G, B, D)`` under each particle's posterior
+        (thesis 3.1: mean ``phi^T w_t``, variance ``noise_var (1 + phi^T A_t^-1 phi)``)."""
+        quad = psi.pow(2).sum(-1)
+        mean = (psi.unsqueeze(-1) * self.v0.unsqueeze(1)).sum(-2)  # (G, B, M)
+        coef = None
+        t = self.steps
+        if t > 0:
+            k = (psi.unsqueeze(-2) @ self.psi_hist[..., :t]).squeeze(-2)  # Psi^T psi, (G, B, t)
+            coef = (self.linv[..., :t, :t] * k.unsqueeze(-2)).sum(-1)  # L_K^-1 k
+            quad = quad - coef.pow(2).sum(-1)
+            mean = mean + (coef.unsqueeze(-1) * self.beta[..., :t, :]).sum(-2)
+        return Prediction(mean, quad.clamp_min(0.0), psi, coef)
 
-        Returns ``mean (G, B, M)``, ``quad (G, B)`` = ``phi^T A_t^-1 phi`` and
-        ``g (G, B, D)`` = ``A_t^-1 phi`` (needed by :meth:`observe`). The predictive variance of
-        the normalised targets is ``noise_var (1 + quad)``.
-        """
-        g = phi @ self.a0_inv  # A_0^-1 symmetric: (G, B, D)
-        if self.steps > 0:
-            # A_t^-1 phi = A_0^-1 phi - U (U^T phi)
-            U = self.U[..., : self.steps]  # (G, B, D, t)
-            coef = phi.unsqueeze(-2) @ U  # (G, B, 1, t)
-            g = g - (U @ coef.transpose(-1, -2)).squeeze(-1)
-        quad = (g * phi).sum(-1).clamp_min(0.0)
-        mean = (phi.unsqueeze(-1) * self.w).sum(-2)  # (G, B, M)
-        return mean, quad, g
-
-    def sample(self, mean: Tensor, quad: Tensor, eps: Tensor) -> Tensor:
+    def sample(self, pred: Prediction, eps: Tensor) -> Tensor:
         """``y = mean + sqrt(noise_var (1 + quad)) eps``: ``(G, B, M)`` normalised targets."""
-        std = torch.sqrt(self.noise_var[:, None] * (1.0 + quad))
-        return mean + std.unsqueeze(-1) * eps
+        std = torch.sqrt(self.noise_var[:, None] * (1.0 + pred.quad))
+        return pred.mean + std.unsqueeze(-1) * eps
 
-    def observe(self, g: Tensor, quad: Tensor, mean: Tensor, y: Tensor) -> None:
-        """BayesUpdate (thesis eq. 3.3) with the observation ``y (G, B, M)`` at the features
-        whose ``predict`` gave ``g``, ``quad``, ``mean``: rank-one (Sherman-Morrison) update."""
+    def observe(self, pred: Prediction, y: Tensor) -> None:
+        """BayesUpdate (thesis eq. 3.3) of every particle with its observation ``y (G, B, M)``
+        at the features of ``pred``: one more row of ``L_K`` (a rank-one Cholesky update)."""
         if not self.track:
             return
-        denom = 1.0 + quad  # (G, B)
-        self.w = self.w + (g / denom.unsqueeze(-1)).unsqueeze(-1) * (y - mean).unsqueeze(-2)
-        u = g / denom.sqrt().unsqueeze(-1)
-        if self.capacity is None:
-            self.U = torch.cat([self.U, u.unsqueeze(-1)], dim=-1)
-        else:
-            if self.steps >= self.capacity:
-                raise RuntimeError(
-                    f"TrackedPosterior capacity {self.capacity} exceeded; pass a larger capacity"
-                )
-            self.U[..., self.steps] = u
-        if self.cov_directions is not None:
-            self.cov_acc = self.cov_acc + (u @ self.cov_directions).pow(2)
+        t = self.steps
+        if t >= self.capacity:
+            raise RuntimeError(f"TrackedPosterior capacity {self.capacity} exceeded")
+        d = torch.sqrt(1.0 + pred.quad)  # (G, B), the new diagonal entry of L_K
+        self.psi_hist[..., t] = pred.psi
+        self.linv[..., t, t] = 1.0 / d
+        beta = (y - pred.mean) / d.unsqueeze(-1)
+        self.beta[..., t, :] = beta
+        if t > 0:
+            # new row of L_K^-1: -(c^T L_K^-1) / d
+            row = (pred.coef.unsqueeze(-1) * self.linv[..., :t, :t]).sum(-2)
+            self.linv[..., t, :t] = -row / d.unsqueeze(-1)
+        if self.probes is not None:
+            # probes^T u_new = (probes^T psi - sum_i c_i probes^T u_i) / d
+            pu = pred.psi @ self.probes  # (G, B, M * K + K)
+            if t > 0:
+                pu = pu - (pred.coef.unsqueeze(-1) * self.probe_hist[..., :t, :]).sum(-2)
+            pu = pu / d.unsqueeze(-1)
+            self.probe_hist[..., t, :] = pu
+            K, M = self.embed_dim, self.num_targets
+            mean_pu = pu[..., : M * K].reshape(*pu.shape[:-1], M, K)
+            self.mean_acc = self.mean_acc + (beta.unsqueeze(-1) * mean_pu).sum(-2)
+            self.cov_acc = self.cov_acc + pu[..., M * K :].pow(2)
+        self.steps = t + 1
+
+    # ------------------------------------------------------------------ embedding statistics
+    def embedding_statistics(self, mean_proj: Tensor, cov_dirs: Tensor) -> tuple[Tensor, Tensor]:
+        """``(P_w^T vec(w_t - w_0) (B, K), c_t (B, G * K))`` for the raw projections
+        ``mean_proj (G * D * M, K)`` and directions ``cov_dirs (G, D, K)`` (see
+        :class:`BeliefEmbedding`); kept up to date incrementally from the first call on."""
+        G, D, M = self.num_groups, self.num_features, self.num_targets
+        K = cov_dirs.shape[-1]
+        if self.probes is None:
+            if self.steps > 0:
+                raise RuntimeError("embedding_statistics must first be called before any update")
+            kw = {"dtype": self.dtype, "device": self.device}
+            pw = mean_proj.to(**kw).reshape(G, D, M * K)
+            # p^T (w_t - w_0) = (L_0^-1 p)^T (v_t - v_0) and r^T A^-1 r = |(L_0^-1 r)^T ...|
+            self.probes = self.whiten @ torch.cat([pw, cov_dirs.to(**kw)], -1)
+            self.probe_hist = torch.zeros(G, self.batch, self.capacity, M * K + K, **kw)
+            self.mean_acc = torch.zeros(G, self.batch, K, **kw)
+            self.cov_acc = torch.zeros(G, self.batch, K, **kw)
+            self.embed_dim = K
+        cov = (self.cov_acc / self.trace0[:, None, None]).permute(1, 0, 2).reshape(self.batch, -1)
+        return self.mean_acc.sum(0), cov
+
+
+class DenseBelief:
+    """The belief of a real episode: one posterior per model, full Cholesky factor, updated
+    with :func:`blr.update` (thesis 3.3) after every real step; O(D^2) per step."""
+
+    def __init__(self, model: BLRRegressor) -> None:
+        self.model = model
+        self.post0 = model._require_posterior()
+        self.post = self.post0
+        self.w0 = blr.posterior_mean(self.post0)  # (G, D, M)
+        self.a0_inv = torch.cholesky_inverse(self.post0.chol)
+        self.trace0 = self.a0_inv.diagonal(dim1=-2, dim2=-1).sum(-1)
+        self.steps = 0
+        self.batch = 1
+
+    def observe_raw(self, x: Tensor, t_norm: Tensor) -> None:
+        """Update with one real input ``x (in_dim,)`` and normalised target ``t_norm (O,)``."""
+        phi = self.model.phi(self.model.normalize_inputs(x))  # (G, D)
+        self.post = blr.update(self.post, phi, self.model.grouped(t_norm))
         self.steps += 1
 
-    def track_covariance_along(self, directions: Tensor) -> None:
-        """Accumulate ``sum_j (r_k^T u_j)^2`` for directions ``r (G, D, K)`` at each update."""
-        if self.steps > 0:
-            raise RuntimeError("set the covariance directions before the first update")
-        self.cov_directions = directions.to(dtype=self.dtype, device=self.device)
-        K = directions.shape[-1]
-        self.cov_acc = torch.zeros(
-            self.num_groups, self.batch, K, dtype=self.dtype, device=self.device
-        )
-
-    # ------------------------------------------------------------------ summaries
-    def mean_change(self) -> Tensor:
-        """``w_t - w_0`` flattened per particle: ``(B, G * D * M)``."""
-        dw = self.w - self.w0.unsqueeze(1)
-        return dw.permute(1, 0, 2, 3).reshape(self.batch, -1)
-
-    def covariance_reduction(self) -> Tensor:
-        """``r_k^T (A_0^-1 - A_t^-1) r_k / tr(A_0^-1)`` along the directions of
-        :meth:`track_covariance_along`: ``(B, G * K)``, zero before any update."""
-        if self.cov_acc is None:
-            raise RuntimeError("call track_covariance_along(directions) first")
-        red = self.cov_acc / self.trace0[:, None, None]
-        return red.permute(1, 0, 2).reshape(self.batch, -1)
+    def embedding_statistics(self, mean_proj: Tensor, cov_dirs: Tensor) -> tuple[Tensor, Tensor]:
+        dw = (blr.posterior_mean(self.post) - self.w0).reshape(1, -1)
+        mean = dw @ mean_proj.to(dw.dtype)
+        # r^T (A_0^-1 - A_t^-1) r = r^T A_0^-1 r - |L_t^-1 r|^2
+        z = torch.linalg.solve_triangular(self.post.chol, cov_dirs.to(dw.dtype), upper=False)
+        base = (cov_dirs * (self.a0_inv @ cov_dirs)).sum(-2)  # (G, K)
+        red = (base - z.pow(2).sum(-2)) / self.trace0[:, None]
+        return mean, red.reshape(1, -1)
 
 
 class BeliefEmbedding:
     """A fixed random projection of the particles' posterior statistics (thesis 3.3, last
     paragraph): ``e = tanh(P_w vec(w_t - w_0) + P_c c_t)``, ``K`` dims, bounded in (-1, 1).
 
-    ``c_t`` are normalised reductions of the posterior covariance along random directions
-    (:meth:`TrackedPosterior.covariance_reduction`). Both statistics are zero for the fitted
-    posterior itself, so the embedding of "nothing new learned" is 0, whichever epoch.
-    The projections are Gaussian, drawn once from ``generator``, scaled so each pre-activation
-    has unit variance for unit-variance statistics.
+    ``c_t`` holds ``r_k^T (A_0^-1 - A_t^-1) r_k / tr(A_0^-1)`` for random directions ``r_k``:
+    how much the posterior covariance has shrunk. Both statistics are zero for the fitted
+    posterior, so the embedding of "nothing new learned" is 0, whichever the epoch. The
+    thesis does not say which statistics it projects nor how it squashes; these are bounded,
+    cheap to track and change with every observation. Projections are Gaussian, drawn once
+    from ``generator``.
 
     Args:
         models: the regressors whose posteriors are embedded, in order.
         dim: K.
     """
 
-    def __init__(
-        self,
-        models: list[BLRRegressor],
-        dim: int,
-        generator: torch.Generator,
-        *,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str = "cpu",
-    ) -> None:
+    def __init__(self, models: list[BLRRegressor], dim: int, generator: torch.Generator) -> None:
         if int(dim) < 1:
             raise ValueError(f"belief embedding dim K must be >= 1, received {dim}")
         self.dim = int(dim)
-        self.mean_proj: list[Tensor] = []
-        self.cov_dirs: list[Tensor] = []
-        self.cov_proj: list[Tensor] = []
-        n_stats = sum(m.num_groups * m.num_features * m.targets_per_group for m in models)
-        n_cov = sum(m.num_groups for m in models) * self.dim
-        for m in models:
-            G, D, M = m.num_groups, m.num_features, m.targets_per_group
+        shapes = [(m.num_groups, m.num_features, m.targets_per_group) for m in models]
+        n_stats = sum(G * D * M for G, D, M in shapes)
+        n_cov = sum(G for G, _, _ in shapes) * self.dim
+        self.mean_proj: list[Tensor] = []  # (G * D * M, K)
+        self.cov_dirs: list[Tensor] = []  # (G, D, K)
+        self.cov_proj: list[Tensor] = []  # (G * K, K)
+        for G, D, M in shapes:
             pw = torch.randn(G * D * M, self.dim, generator=generator, dtype=torch.float64)
-            self.mean_proj.append((pw / math.sqrt(n_stats)).to(dtype=dtype, device=device))
-            dirs = torch.randn(G, D, self.dim, generator=generator, dtype=torch.float64)
-            self.cov_dirs.append(dirs.to(dtype=dtype, device=device))
+            self.mean_proj.append(pw / math.sqrt(n_stats))
+            self.cov_dirs.append(
+                torch.randn(G, D, self.dim, generator=generator, dtype=torch.float64)
+            )
             pc = torch.randn(G * self.dim, self.dim, generator=generator, dtype=torch.float64)
-            self.cov_proj.append((pc * math.sqrt(self.dim / n_cov)).to(dtype=dtype, device=device))
+            self.cov_proj.append(pc * math.sqrt(self.dim / n_cov))
 
-    def __call__(self, beliefs: list[TrackedPosterior]) -> Tensor:
-        """``(B, K)`` embeddings of the particles' beliefs."""
+    def __call__(self, beliefs: list[TrackedPosterior] | list[DenseBelief]) -> Tensor:
+        """``(B, K)`` embeddings of the particles' beliefs (one belief per model)."""
         if len(beliefs) != len(self.mean_proj):
             raise ValueError(
                 f"expected {len(self.mean_proj)} beliefs (one per model), received {len(beliefs)}"
             )
         pre = 0.0
         for b, pw, dirs, pc in zip(beliefs, self.mean_proj, self.cov_dirs, self.cov_proj):
-            if b.cov_directions is None:
-                b.track_covariance_along(dirs)
-            pre = pre + b.mean_change() @ pw.to(b.dtype)
-            if b.steps > 0:
-                pre = pre + b.covariance_reduction() @ pc.to(b.dtype)
+            mean, cov = b.embedding_statistics(pw, dirs)
+            pre = pre + mean + cov @ pc.to(cov.dtype)
         return torch.tanh(pre)

@@ -185,24 +185,21 @@ class RolloutEngine:
             a = a.reshape(B, -1).to(self.dtype)
             x = torch.cat([s, a], dim=-1)
             # dynamics: predict, sample s' from the predictive, BayesUpdate (thesis eq. 3.3)
-            phi = dyn.features(x)
-            mean, quad, g = dyn.predict(phi)
-            eps = _expand_noise(dyn_eps[t], C)
-            y = dyn.sample(mean, quad, eps)
-            dyn.observe(g, quad, mean, y)
+            pred = dyn.predict(dyn.features(x))
+            y = dyn.sample(pred, _expand_noise(dyn_eps[t], C))
+            dyn.observe(pred, y)
             s_next = self.dynamics.outputs(x, self.dynamics.ungrouped(y))
             if self.state_low is not None:
                 s_next = torch.maximum(torch.minimum(s_next, self.state_high), self.state_low)
             # reward
             if rew is not None:
                 xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
-                phi_r = rew.features(xr)
-                mean_r, quad_r, g_r = rew.predict(phi_r)
+                pred_r = rew.predict(rew.features(xr))
                 if self.sample_reward:
-                    y_r = rew.sample(mean_r, quad_r, _expand_noise(rew_eps[t], C))
+                    y_r = rew.sample(pred_r, _expand_noise(rew_eps[t], C))
                 else:
-                    y_r = mean_r
-                rew.observe(g_r, quad_r, mean_r, y_r)
+                    y_r = pred_r.mean
+                rew.observe(pred_r, y_r)
                 r = self.reward_model.outputs(xr, self.reward_model.ungrouped(y_r)).squeeze(-1)
             else:
                 r = self.reward_fn(s, a, s_next)

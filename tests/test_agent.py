@@ -120,11 +120,37 @@ def test_bad_popsize():
         CMAESConfig(popsize=0)
 
 
-def test_known_reward_without_reward_fn_is_refused():
-    env = gymnasium.make("MountainCarContinuous-v0")
-    env.spec = None  # an env the library knows nothing about
+class PointMass(gymnasium.Env):
+    """A user env the library knows nothing about: push a 1-D point mass to the origin."""
+
+    observation_space = gymnasium.spaces.Box(-10.0, 10.0, (2,), np.float64)
+    action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = self.np_random.uniform(-1, 1, size=2)
+        self.t = 0
+        return self.state.copy(), {}
+
+    def step(self, action):
+        x, v = self.state
+        v = v + 0.1 * float(np.clip(action[0], -1, 1))
+        x = x + 0.1 * v
+        self.state = np.array([x, v])
+        self.t += 1
+        return self.state.copy(), -(x**2), False, self.t >= 20, {}
+
+
+def test_custom_env_with_and_without_reward_fn():
     with pytest.raises(ValueError, match="reward_fn"):
-        BayesPolicySearchAgent(env, tiny("MountainCarContinuous-v0", reward="known"))
+        BayesPolicySearchAgent(PointMass(), tiny("PointMass", reward="known"))
+    agent = BayesPolicySearchAgent(
+        PointMass(),
+        tiny("PointMass", reward="known"),
+        reward_fn=lambda s, a, s_next: -(s[..., 0] ** 2),
+    ).learn()
+    assert np.isfinite(agent.history[-1]["return"])
+    assert BayesPolicySearchAgent(PointMass(), tiny("PointMass")).learn().num_episodes == 2
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):

@@ -134,12 +134,11 @@ def test_one_tracked_step_equals_refit_with_the_hypothetical_point():
     g = torch.Generator().manual_seed(3)
     x = torch.randn(4, S + A, generator=g, dtype=f64)
     tp = TrackedPosterior(dyn, 4, capacity=2)
-    phi = tp.features(x)
-    mean, quad, gvec = tp.predict(phi)
-    y = tp.sample(mean, quad, torch.randn(mean.shape, generator=g, dtype=f64))
-    tp.observe(gvec, quad, mean, y)
+    pred = tp.predict(tp.features(x))
+    y = tp.sample(pred, torch.randn(pred.mean.shape, generator=g, dtype=f64))
+    tp.observe(pred, y)
     x2 = torch.randn(4, S + A, generator=g, dtype=f64)
-    m2, q2, _ = tp.predict(tp.features(x2))
+    m2, q2, _, _ = tp.predict(tp.features(x2))
     for b in range(4):
         refit = blr.update(dyn.posterior, dyn.phi(dyn.normalize_inputs(x[b])), y[:, b])
         phi2 = dyn.phi(dyn.normalize_inputs(x2[b])).unsqueeze(-2)
@@ -171,10 +170,8 @@ def test_embedding_identical_for_identical_posteriors_changes_after_update_bound
     x = torch.randn(3, S + A, generator=g, dtype=f64)
     x[1] = x[0]
     for b in beliefs:
-        phi = b.features(x)
-        mean, quad, gv = b.predict(phi)
-        y = mean + 3.0
-        b.observe(gv, quad, mean, y)
+        pred = b.predict(b.features(x))
+        b.observe(pred, pred.mean + 3.0)
     e1 = emb(beliefs)
     assert torch.equal(e1[0], e1[1])
     assert not torch.allclose(e1[0], e0[0])
@@ -202,3 +199,46 @@ def test_engine_rejects_bad_arguments():
             torch.zeros(4, 5, dtype=f64),
             eng.draw_noise(4, gen),
         )
+
+
+def test_tracked_posterior_many_updates_equal_cholesky_updates_and_dense_belief():
+    from bayes_policy_search.belief import DenseBelief
+
+    dyn, rew = _fitted_models(shared=True)
+    emb = BeliefEmbedding([dyn], 3, torch.Generator().manual_seed(2))
+    B, T = 3, 40
+    tp = TrackedPosterior(dyn, B, capacity=T)
+    dense = [DenseBelief(dyn) for _ in range(B)]
+    emb([tp])  # registers the embedding statistics before the first update
+    g = torch.Generator().manual_seed(9)
+    for _ in range(T):
+        x = torch.randn(B, S + A, generator=g, dtype=f64)
+        y = torch.randn(1, B, S, generator=g, dtype=f64)  # (G=1, B, M=S)
+        tp.observe(tp.predict(tp.features(x)), y)
+        for b in range(B):
+            dense[b].observe_raw(x[b], y[0, b])
+    xq = torch.randn(B, S + A, generator=g, dtype=f64)
+    pred = tp.predict(tp.features(xq))
+    e_tracked = emb([tp])
+    for b in range(B):
+        m, v = blr.predict(dense[b].post, dyn.phi(dyn.normalize_inputs(xq[b])).unsqueeze(-2))
+        torch.testing.assert_close(pred.mean[:, b], m[:, 0], rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(
+            dyn.noise_var * (1 + pred.quad[:, b]), v[:, 0], rtol=1e-9, atol=1e-9
+        )
+        torch.testing.assert_close(e_tracked[b], emb([dense[b]])[0], rtol=1e-9, atol=1e-9)
+
+
+def test_float64_engine_finite_on_ill_conditioned_posterior():
+    # deterministic data and a tiny noise floor: the fitted precision is badly conditioned
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(200, S + A, generator=g, dtype=f64) * 2 - 1
+    dyn = BLRRegressor(S + A, S, 30, delta=True, noise_std_floor=1e-4, noise_std=1e-3)
+    dyn.fit(x, x[:, :S] + 0.05 * torch.sin(3 * x[:, 1:3]), iterations=30)
+    rew = BLRRegressor(S + A, 1, 20, noise_std_floor=1e-4, noise_std=1e-3)
+    rew.fit(x, -(x[:, :1] ** 2), iterations=30)
+    policy = _policy(0)
+    eng = RolloutEngine(dyn, policy, horizon=30, gamma=0.99, reward_model=rew)
+    th = torch.randn(8, policy.num_params, generator=g, dtype=f64)
+    res = eng.evaluate(th, torch.rand(10, S, generator=g, dtype=f64) * 4 - 2, eng.draw_noise(10, g))
+    assert torch.isfinite(res.returns).all()
