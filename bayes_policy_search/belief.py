@@ -46,7 +46,7 @@ class Prediction(NamedTuple):
     mean: Tensor  # (G, B, M) predictive mean of the normalised targets
     quad: Tensor  # (G, B) phi^T A_t^-1 phi; predictive variance is noise_var (1 + quad)
     psi: Tensor  # (G, B, D) whitened features
-    coef: Tensor | None  # (G, B, t) c = L_K^-1 Psi_t^T psi, None before any update
+    coef: Tensor  # (G, B, D) g = (I - U_t U_t^T) psi = L_0^T A_t^-1 phi
 
 
 class TrackedPosterior:
@@ -94,13 +94,12 @@ class TrackedPosterior:
         self.x_mean, self.x_std = model.x_mean.to(**kw), model.x_std.to(**kw)
         self.capacity = int(capacity) if self.track else 0
         H, B = self.capacity, self.batch
-        self.psi_hist = torch.zeros(G, B, D, H, **kw)  # Psi_t, D-major for (1 x D)(D x t)
-        self.linv = torch.zeros(G, B, H, H, **kw)  # L_K^-1, lower triangular
-        self.beta = torch.zeros(G, B, H, M, **kw)
+        self.u_hist = torch.zeros(G, B, D, H, **kw)  # U_t, D-major
+        self.u_hist_t = torch.zeros(G, B, H, D, **kw)  # U_t^T, t-major
+        self.v = self.v0.unsqueeze(1).expand(G, B, D, M).clone()  # whitened means
         self.steps = 0
         # embedding statistics (see BeliefEmbedding), registered before the first update
         self.probes: Tensor | None = None  # (G, D, M * K + K) whitened probe directions
-        self.probe_hist: Tensor | None = None  # (G, B, H, M * K + K): probes^T u_j
         self.mean_acc: Tensor | None = None  # (G, B, K): probes^T (v_t - v_0)
         self.cov_acc: Tensor | None = None  # (G, B, K): sum_j (r_k^T u_j)^2
         self.embed_dim = 0
@@ -115,16 +114,16 @@ class TrackedPosterior:
     def predict(self, psi: Tensor) -> Prediction:
         """Predictive at whitened features ``psi (G, B, D)`` under each particle's posterior
         (thesis 3.1: mean ``phi^T w_t``, variance ``noise_var (1 + phi^T A_t^-1 phi)``)."""
-        quad = psi.pow(2).sum(-1)
-        mean = (psi.unsqueeze(-1) * self.v0.unsqueeze(1)).sum(-2)  # (G, B, M)
-        coef = None
+        g = psi
         t = self.steps
         if t > 0:
-            k = (psi.unsqueeze(-2) @ self.psi_hist[..., :t]).squeeze(-2)  # Psi^T psi, (G, B, t)
-            coef = (self.linv[..., :t, :t] * k.unsqueeze(-2)).sum(-1)  # L_K^-1 k
-            quad = quad - coef.pow(2).sum(-1)
-            mean = mean + (coef.unsqueeze(-1) * self.beta[..., :t, :]).sum(-2)
-        return Prediction(mean, quad.clamp_min(0.0), psi, coef)
+            # c = U^T psi and U c as row-vector x matrix products, each against the layout
+            # that makes it one: (1 x D)(D x t) and (1 x t)(t x D)
+            coef = psi.unsqueeze(-2) @ self.u_hist[..., :t]  # (G, B, 1, t)
+            g = psi - (coef @ self.u_hist_t[..., :t, :]).squeeze(-2)  # (I - U U^T) psi
+        quad = (g * psi).sum(-1).clamp_min(0.0)
+        mean = (psi.unsqueeze(-1) * self.v).sum(-2)  # (G, B, M)
+        return Prediction(mean, quad, psi, g)
 
     def sample(self, pred: Prediction, eps: Tensor) -> Tensor:
         """``y = mean + sqrt(noise_var (1 + quad)) eps``: ``(G, B, M)`` normalised targets."""
@@ -133,28 +132,20 @@ class TrackedPosterior:
 
     def observe(self, pred: Prediction, y: Tensor) -> None:
         """BayesUpdate (thesis eq. 3.3) of every particle with its observation ``y (G, B, M)``
-        at the features of ``pred``: one more row of ``L_K`` (a rank-one Cholesky update)."""
+        at the features of ``pred``: a rank-one update, ``u = (I - U U^T) psi / d``."""
         if not self.track:
             return
         t = self.steps
         if t >= self.capacity:
             raise RuntimeError(f"TrackedPosterior capacity {self.capacity} exceeded")
-        d = torch.sqrt(1.0 + pred.quad)  # (G, B), the new diagonal entry of L_K
-        self.psi_hist[..., t] = pred.psi
-        self.linv[..., t, t] = 1.0 / d
-        beta = (y - pred.mean) / d.unsqueeze(-1)
-        self.beta[..., t, :] = beta
-        if t > 0:
-            # new row of L_K^-1: -(c^T L_K^-1) / d
-            row = (pred.coef.unsqueeze(-1) * self.linv[..., :t, :t]).sum(-2)
-            self.linv[..., t, :t] = -row / d.unsqueeze(-1)
+        d = torch.sqrt(1.0 + pred.quad).unsqueeze(-1)  # (G, B, 1)
+        u = pred.coef / d
+        beta = (y - pred.mean) / d  # (G, B, M)
+        self.u_hist[..., t] = u
+        self.u_hist_t[..., t, :] = u
+        self.v = self.v + u.unsqueeze(-1) * beta.unsqueeze(-2)
         if self.probes is not None:
-            # probes^T u_new = (probes^T psi - sum_i c_i probes^T u_i) / d
-            pu = pred.psi @ self.probes  # (G, B, M * K + K)
-            if t > 0:
-                pu = pu - (pred.coef.unsqueeze(-1) * self.probe_hist[..., :t, :]).sum(-2)
-            pu = pu / d.unsqueeze(-1)
-            self.probe_hist[..., t, :] = pu
+            pu = u @ self.probes  # (G, B, M * K + K)
             K, M = self.embed_dim, self.num_targets
             mean_pu = pu[..., : M * K].reshape(*pu.shape[:-1], M, K)
             self.mean_acc = self.mean_acc + (beta.unsqueeze(-1) * mean_pu).sum(-2)
@@ -175,7 +166,6 @@ class TrackedPosterior:
             pw = mean_proj.to(**kw).reshape(G, D, M * K)
             # p^T (w_t - w_0) = (L_0^-1 p)^T (v_t - v_0) and r^T A^-1 r = |(L_0^-1 r)^T ...|
             self.probes = self.whiten @ torch.cat([pw, cov_dirs.to(**kw)], -1)
-            self.probe_hist = torch.zeros(G, self.batch, self.capacity, M * K + K, **kw)
             self.mean_acc = torch.zeros(G, self.batch, K, **kw)
             self.cov_acc = torch.zeros(G, self.batch, K, **kw)
             self.embed_dim = K

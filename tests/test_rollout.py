@@ -204,7 +204,7 @@ def test_engine_rejects_bad_arguments():
 def test_tracked_posterior_many_updates_equal_cholesky_updates_and_dense_belief():
     from bayes_policy_search.belief import DenseBelief
 
-    dyn, rew = _fitted_models(shared=True)
+    dyn, _rew = _fitted_models(shared=True)
     emb = BeliefEmbedding([dyn], 3, torch.Generator().manual_seed(2))
     B, T = 3, 40
     tp = TrackedPosterior(dyn, B, capacity=T)

@@ -1,0 +1,208 @@
+"""Benchmarks (timings belong here, never in tests). Medians of repeated runs after warm-up.
+
+    python scripts/bench.py blr --threads 1          # fit, rank-one update vs refactorisation
+    python scripts/bench.py generation --threads 1   # ms per CMA-ES generation vs a reference
+
+``generation`` times the fitness of one CMA-ES population on models fitted to one random
+episode of the env, with belief tracking on and off, beside a reference that does what the
+seed code did: one particle at a time, in NumPy, a rank-one (Sherman-Morrison) update of that
+particle's inverse precision per step. Both use the same start states and normal draws, and the
+script prints the largest fitness difference between them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bayes_policy_search.models import BLRRegressor, blr
+
+
+def median_time(fn, repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_blr(args: argparse.Namespace) -> None:
+    g = torch.Generator().manual_seed(0)
+    print("| what | D | dtype | median ms |")
+    print("|---|---|---|---|")
+    x = torch.randn(600, 4, generator=g, dtype=torch.float64)
+    y = torch.sin(x[:, :3]) + 0.1 * torch.randn(600, 3, generator=g, dtype=torch.float64)
+    for D in (50, 150, 256):
+
+        def fit(D=D):
+            BLRRegressor(4, 3, D).fit(x, y, iterations=100)
+
+        print(
+            f"| LML fit, N=600, 3 outputs, L-BFGS <= 100 it | {D} | float64 | "
+            f"{1e3 * median_time(fit, args.repeats, 1):.1f} |"
+        )
+    B = 480
+    for dtype in (torch.float32, torch.float64):
+        for D in (50, 100, 256, 512):
+            a = torch.randn(B, D, D, generator=g, dtype=torch.float64) / math.sqrt(D)
+            A = (a @ a.transpose(-1, -2) + torch.eye(D, dtype=torch.float64)).to(dtype)
+            L = torch.linalg.cholesky(A)
+            phi = torch.randn(B, D, generator=g, dtype=torch.float64).to(dtype)
+            upd = median_time(lambda: blr.cholesky_rank_one_update(L, phi), args.repeats)
+            ref = median_time(
+                lambda: torch.linalg.cholesky(A + phi.unsqueeze(-1) * phi.unsqueeze(-2)),
+                args.repeats,
+            )
+            name = str(dtype).removeprefix("torch.")
+            print(f"| rank-one Cholesky update, batch {B} | {D} | {name} | {1e3 * upd:.2f} |")
+            print(
+                f"| refactorisation (cholesky of A + phi phi^T), batch {B} | {D} | {name} | "
+                f"{1e3 * ref:.2f} |"
+            )
+
+
+def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> float:
+    """The seed code's way: one particle at a time, NumPy, Sherman-Morrison per step."""
+    eng = agent.rollout_engine()
+    policy_theta = theta.detach().clone()
+    saved = agent.policy.get_flat().detach().clone()
+    agent.policy.set_flat(policy_theta)
+    models = [agent.dynamics] + ([agent.reward_model] if agent.reward_model is not None else [])
+    prep = []
+    for m in models:
+        post = m.posterior
+        ainv = torch.cholesky_inverse(post.chol).numpy()  # (G, D, D)
+        w0 = blr.posterior_mean(post).numpy()  # (G, D, M)
+        freq = m.features.scaled_frequencies().detach().numpy()  # (G, D, in)
+        phase = m.features.phase.numpy()
+        amp = (m.features.signal_std.detach() * math.sqrt(2.0 / m.num_features)).numpy()
+        prep.append((m, ainv, w0, freq, phase, amp, m.noise_var.detach().numpy()))
+    total = 0.0
+    H = eng.horizon
+    for p in range(s0.shape[0]):
+        state = [(ainv.copy(), w0.copy()) for (_, ainv, w0, *_rest) in prep]
+        s = s0[p].numpy().copy()
+        ret = 0.0
+        for t in range(H):
+            e = None
+            if agent.embedding is not None:
+                emb = agent.embedding
+                pre = np.zeros(emb.dim)
+                for i, (_m, a0, w0, *_r) in enumerate(prep):
+                    ainv, w = state[i]
+                    pre += (w - w0).reshape(-1) @ emb.mean_proj[i].numpy()
+                    dirs = emb.cov_dirs[i].numpy()  # (G, D, K)
+                    red = np.einsum("gdk,gde,gek->gk", dirs, a0 - ainv, dirs)
+                    red /= np.trace(a0, axis1=-2, axis2=-1)[:, None]
+                    pre += red.reshape(-1) @ emb.cov_proj[i].numpy()
+                e = torch.as_tensor(np.tanh(pre))
+            with torch.no_grad():
+                a = agent.policy(torch.as_tensor(s), e).numpy()
+            x = np.concatenate([s, a])
+            outs = []
+            for i, (m, _a0, _w, freq, phase, amp, nv) in enumerate(prep):
+                xi = (
+                    x
+                    if (i == 0 or agent.config.reward_inputs == "sa")
+                    else np.concatenate([x, s_next])
+                )
+                xn = (xi - m.x_mean.numpy()) / m.x_std.numpy()
+                ainv, w = state[i]
+                eps = (noise.dynamics if i == 0 else noise.reward)[t, :, p].numpy()  # (G, M)
+                ys = []
+                for gi in range(m.num_groups):
+                    phi = amp[gi] * np.cos(freq[gi] @ xn + phase[gi])
+                    g = ainv[gi] @ phi
+                    q = max(float(phi @ g), 0.0)
+                    mean = phi @ w[gi]
+                    y = mean + math.sqrt(nv[gi] * (1 + q)) * eps[gi]
+                    if i == 1 and not agent.config.sample_reward:
+                        y = mean
+                    if agent.config.belief_tracking:
+                        w[gi] = w[gi] + np.outer(g / (1 + q), y - mean)
+                        ainv[gi] = ainv[gi] - np.outer(g, g) / (1 + q)
+                    ys.append(y)
+                y = np.concatenate(ys) if m.shared_covariance is False else ys[0]
+                out = m.outputs(torch.as_tensor(xi), torch.as_tensor(y)).numpy()
+                outs.append(out)
+                if i == 0:
+                    s_next = np.clip(out, eng.state_low.numpy(), eng.state_high.numpy())
+            r = (
+                float(outs[1][0])
+                if len(outs) > 1
+                else float(
+                    agent.reward_fn(torch.as_tensor(s), torch.as_tensor(a), torch.as_tensor(s_next))
+                )
+            )
+            ret += agent.config.gamma**t * r
+            s = s_next
+        total += ret
+    agent.policy.set_flat(saved)
+    return total / s0.shape[0]
+
+
+def bench_generation(args: argparse.Namespace) -> None:
+    from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search.config import thesis_config
+
+    print(
+        "| env | C x P x H | tracking | engine ms / generation | reference ms / generation "
+        "(from candidates timed) | ratio | max fitness diff |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for env_id in args.envs:
+        for tracking in (True, False):
+            cfg = thesis_config(env_id, episodes=1, eval_episodes=0, belief_tracking=tracking)
+            agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
+            agent.fit_models()
+            eng = agent.rollout_engine()
+            gen = torch.Generator().manual_seed(1)
+            C, P = cfg.cmaes.popsize, cfg.particles
+            thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
+            s0 = agent.sample_start_states(P)
+            noise = eng.draw_noise(P, gen)
+            ms = 1e3 * median_time(lambda: eng.evaluate(thetas, s0, noise), args.repeats)
+            fit = eng.evaluate(thetas, s0, noise).returns
+            n_ref = min(args.reference_candidates, C)
+            t0 = time.perf_counter()
+            ref = [reference_fitness(agent, thetas[c], s0, noise) for c in range(n_ref)]
+            ref_ms = 1e3 * (time.perf_counter() - t0) / n_ref * C
+            diff = max(abs(float(fit[c]) - ref[c]) for c in range(n_ref))
+            print(
+                f"| {env_id} | {C} x {P} x {cfg.horizon} | {'on' if tracking else 'off'} | "
+                f"{ms:.1f} | {ref_ms:.0f} ({n_ref}) | {ref_ms / ms:.0f}x | {diff:.2e} |"
+            )
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("what", choices=["blr", "generation"])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--envs", nargs="+", default=["Pendulum-v1", "MountainCarContinuous-v0"])
+    p.add_argument("--reference-candidates", type=int, default=2)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    print(
+        f"# {args.what}: torch {torch.__version__}, {args.threads} thread(s), "
+        f"{platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}"
+    )
+    {"blr": bench_blr, "generation": bench_generation}[args.what](args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
