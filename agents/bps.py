@@ -43,6 +43,8 @@ from bayes_policy_search.rollout import RolloutEngine
 
 Callback = Callable[[str, dict[str, Any]], None]
 CHECKPOINT_FORMAT = "bayes-policy-search/agent/1"
+CHECKPOINT_NAME = "checkpoint.pt"
+PREVIOUS_CHECKPOINT_NAME = "checkpoint.prev.pt"
 
 
 class BayesPolicySearchAgent:
@@ -163,6 +165,7 @@ class BayesPolicySearchAgent:
         self.initial_obs: list[np.ndarray] = []
         self.num_episodes = 0
         self.history: list[dict[str, Any]] = []
+        self.tensorboard_log = tensorboard_log
         self.logger = Logger(tensorboard_log) if tensorboard_log is not None else None
         if self.logger is not None:
             self.logger.text("hyperparameters", config.to_json())
@@ -170,9 +173,16 @@ class BayesPolicySearchAgent:
         self._fitted = False
 
     # ------------------------------------------------------------------ public surface
-    def learn(self, episodes: int | None = None) -> BayesPolicySearchAgent:
+    def learn(
+        self, episodes: int | None = None, *, checkpoint_dir: str | os.PathLike | None = None
+    ) -> BayesPolicySearchAgent:
         """Run real episodes until ``episodes`` (default ``config.episodes``) have been run in
-        total, the random ones included. Returns self."""
+        total, the random ones included. Returns self.
+
+        With ``checkpoint_dir``, the whole agent is saved there after every episode
+        (``checkpoint.pt``, the one before kept as ``checkpoint.prev.pt``), so that
+        :meth:`resume` continues exactly where the last finished episode left off.
+        """
         total = self.config.episodes if episodes is None else int(episodes)
         if total < 1:
             raise ValueError(f"episodes must be >= 1, received {episodes}")
@@ -181,9 +191,40 @@ class BayesPolicySearchAgent:
                 self._random_episode()
             else:
                 self._epoch()
+            if checkpoint_dir is not None:
+                self.checkpoint(checkpoint_dir)
         if self.logger is not None:
             self.logger.flush()
         return self
+
+    def checkpoint(self, directory: str | os.PathLike) -> Path:
+        """Save to ``directory/checkpoint.pt``, keeping the previous one as a fallback."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        current, previous = directory / CHECKPOINT_NAME, directory / PREVIOUS_CHECKPOINT_NAME
+        if self.logger is not None:
+            self.logger.flush()  # events up to this episode are on disk before the checkpoint
+        if current.exists():
+            os.replace(current, previous)
+        self.save(current)
+        return current
+
+    @classmethod
+    def resume(cls, directory: str | os.PathLike, **kwargs: Any) -> BayesPolicySearchAgent:
+        """Load the newest readable checkpoint in ``directory`` (falling back to the previous
+        one when the newest is truncated or corrupt)."""
+        directory = Path(directory)
+        errors = []
+        for name in (CHECKPOINT_NAME, PREVIOUS_CHECKPOINT_NAME):
+            path = directory / name
+            if not path.is_file():
+                continue
+            try:
+                return cls.load(path, **kwargs)
+            except ValueError as exc:
+                errors.append(f"{name}: {exc}")
+        detail = "; ".join(errors) if errors else "no checkpoint files"
+        raise ValueError(f"cannot resume from {directory}: {detail}")
 
     def predict(
         self,
@@ -488,6 +529,9 @@ class BayesPolicySearchAgent:
         agent.rollout_generator.set_state(state["rollout_generator"])
         agent.action_rng.set_state(_rng_from_state(state["action_rng"]))
         agent.history = list(state["history"])
+        if agent.logger is not None:  # continue the curves: drop events past the checkpoint
+            agent.logger.close()
+            agent.logger = Logger(agent.tensorboard_log, purge_step=agent.num_episodes + 1)
         return agent
 
 

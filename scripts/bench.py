@@ -61,9 +61,13 @@ def bench_blr(args: argparse.Namespace) -> None:
             A = (a @ a.transpose(-1, -2) + torch.eye(D, dtype=torch.float64)).to(dtype)
             L = torch.linalg.cholesky(A)
             phi = torch.randn(B, D, generator=g, dtype=torch.float64).to(dtype)
-            upd = median_time(lambda: blr.cholesky_rank_one_update(L, phi), args.repeats)
+            upd = median_time(
+                lambda L=L, phi=phi: blr.cholesky_rank_one_update(L, phi), args.repeats
+            )
             ref = median_time(
-                lambda: torch.linalg.cholesky(A + phi.unsqueeze(-1) * phi.unsqueeze(-2)),
+                lambda A=A, phi=phi: torch.linalg.cholesky(
+                    A + phi.unsqueeze(-1) * phi.unsqueeze(-2)
+                ),
                 args.repeats,
             )
             name = str(dtype).removeprefix("torch.")
@@ -95,6 +99,7 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
     for p in range(s0.shape[0]):
         state = [(ainv.copy(), w0.copy()) for (_, ainv, w0, *_rest) in prep]
         s = s0[p].numpy().copy()
+        s_next = s
         ret = 0.0
         for t in range(H):
             e = None
@@ -174,7 +179,9 @@ def bench_generation(args: argparse.Namespace) -> None:
             thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
             s0 = agent.sample_start_states(P)
             noise = eng.draw_noise(P, gen)
-            ms = 1e3 * median_time(lambda: eng.evaluate(thetas, s0, noise), args.repeats)
+            ms = 1e3 * median_time(
+                lambda eng=eng, th=thetas, s0=s0, nz=noise: eng.evaluate(th, s0, nz), args.repeats
+            )
             fit = eng.evaluate(thetas, s0, noise).returns
             n_ref = min(args.reference_candidates, C)
             t0 = time.perf_counter()

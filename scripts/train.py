@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -30,6 +31,13 @@ from bayes_policy_search.evaluation import evaluate
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--env", default="Pendulum-v1", help="gymnasium id (default Pendulum-v1)")
+    p.add_argument(
+        "--agent",
+        choices=["bps", "ddpg"],
+        default="bps",
+        help="bps: Bayesian policy search (default); ddpg: the SB3 baseline with "
+        "rl-baselines3-zoo settings (flags that do not apply are ignored)",
+    )
     p.add_argument("--episodes", type=int, help="real episodes in total, the random one included")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--logdir", default="runs", help="parent directory of run directories")
@@ -58,6 +66,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--rollout-dtype", choices=["float32", "float64"])
     p.add_argument("--eval-episodes", type=int, help="evaluation episodes after each episode")
     p.add_argument("--quiet", action="store_true", help="no console progress")
+    p.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        help="continue the run in RUN_DIR from its last checkpoint (its own config; "
+        "other flags but --quiet/--threads are ignored)",
+    )
     return p.parse_args(argv)
 
 
@@ -85,26 +99,9 @@ def build_config(args: argparse.Namespace):
     return config
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    if args.threads < 1:
-        raise SystemExit(f"--threads must be >= 1, received {args.threads}")
-    torch.set_num_threads(args.threads)
-    try:
-        config = build_config(args)
-    except ValueError as exc:
-        raise SystemExit(f"error: {exc}") from None
-    try:
-        make_env(args.env).close()  # a clear error for a bad id before anything is written
-    except (ValueError, ImportError) as exc:
-        raise SystemExit(f"error: {exc}") from None
-    run_dir = Path(args.logdir) / f"{args.env}__bps__{args.seed}__{int(time.time())}"
-    run_dir.mkdir(parents=True, exist_ok=False)
-    (run_dir / "config.json").write_text(config.to_json())
-    t0 = time.perf_counter()
-
+def make_progress(quiet: bool, t0: float):
     def progress(event: str, info: dict) -> None:
-        if args.quiet or event != "episode":
+        if quiet or event != "episode":
             return
         parts = [f"episode {info['episode']:3d}", f"return {info['return']:9.2f}"]
         if "eval/mean_return" in info:
@@ -117,24 +114,18 @@ def main(argv: list[str] | None = None) -> int:
         parts.append(f"{time.perf_counter() - t0:6.1f}s")
         print("  ".join(parts), flush=True)
 
-    try:
-        agent = BayesPolicySearchAgent(
-            args.env,
-            config,
-            seed=args.seed,
-            device=args.device,
-            tensorboard_log=run_dir,
-            callback=progress,
-        )
-    except ValueError as exc:
-        raise SystemExit(f"error: {exc}") from None
-    if not args.quiet:
-        print(f"run dir {run_dir}", flush=True)
-    agent.learn()
+    return progress
+
+
+def _terminate(signum, frame):  # SIGTERM: stop like Ctrl-C; the last checkpoint stays valid
+    raise KeyboardInterrupt
+
+
+def finish(agent, run_dir: Path, t0: float, quiet: bool) -> int:
     path = run_dir / "agent.pt"
     agent.save(path)
     reloaded = BayesPolicySearchAgent.load(path)
-    res = evaluate(reloaded, reloaded.env, episodes=max(1, config.eval_episodes))
+    res = evaluate(reloaded, reloaded.env, episodes=max(1, agent.config.eval_episodes))
     summary = {
         "run_dir": os.fspath(run_dir),
         "episodes": agent.num_episodes,
@@ -142,12 +133,98 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": time.perf_counter() - t0,
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    if not args.quiet:
+    if not quiet:
         print(
             f"saved {path}; reloaded agent: eval mean return {res.mean:.2f} "
             f"over {len(res.returns)} episodes; {summary['wall_s']:.1f}s",
             flush=True,
         )
+    return 0
+
+
+def resume(args: argparse.Namespace, t0: float) -> int:
+    run_dir = Path(args.resume)
+    try:
+        agent = BayesPolicySearchAgent.resume(
+            run_dir, tensorboard_log=run_dir, callback=make_progress(args.quiet, t0)
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    if not args.quiet:
+        print(f"resuming {run_dir} after episode {agent.num_episodes}", flush=True)
+    try:
+        agent.learn(checkpoint_dir=run_dir)
+    except KeyboardInterrupt:
+        print(f"interrupted; continue with --resume {run_dir}", file=sys.stderr)
+        return 130
+    return finish(agent, run_dir, t0, args.quiet)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads < 1:
+        raise SystemExit(f"--threads must be >= 1, received {args.threads}")
+    torch.set_num_threads(args.threads)
+    try:
+        config = build_config(args)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    signal.signal(signal.SIGTERM, _terminate)
+    t0 = time.perf_counter()
+    if args.resume:
+        return resume(args, t0)
+    try:
+        make_env(args.env).close()  # a clear error for a bad id before anything is written
+    except (ValueError, ImportError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    run_dir = Path(args.logdir) / f"{args.env}__{args.agent}__{args.seed}__{int(time.time())}"
+    run_dir.mkdir(parents=True, exist_ok=False)
+    (run_dir / "config.json").write_text(config.to_json())
+
+    progress = make_progress(args.quiet, t0)
+
+    if args.agent == "ddpg":
+        from agents.ddpg import DDPGAgent
+
+        agent = DDPGAgent(
+            args.env,
+            seed=args.seed,
+            device=args.device,
+            tensorboard_log=run_dir,
+            callback=progress,
+        )
+        (run_dir / "config.json").write_text(
+            json.dumps(agent.config.__dict__, indent=2, default=list)
+        )
+        if not args.quiet:
+            print(f"run dir {run_dir}", flush=True)
+        agent.learn(episodes=args.episodes)
+        path = run_dir / "agent"
+        agent.save(path)
+        reloaded = DDPGAgent.load(path)
+    else:
+        try:
+            agent = BayesPolicySearchAgent(
+                args.env,
+                config,
+                seed=args.seed,
+                device=args.device,
+                tensorboard_log=run_dir,
+                callback=progress,
+            )
+        except ValueError as exc:
+            raise SystemExit(f"error: {exc}") from None
+        if not args.quiet:
+            print(f"run dir {run_dir}", flush=True)
+        try:
+            agent.learn(checkpoint_dir=run_dir)
+        except KeyboardInterrupt:
+            print(f"interrupted; continue with --resume {run_dir}", file=sys.stderr)
+            return 130
+        return finish(agent, run_dir, t0, args.quiet)
+    res = evaluate(reloaded, reloaded.env, episodes=max(1, config.eval_episodes))
+    if not args.quiet:
+        print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
     return 0
 
 

@@ -1,0 +1,218 @@
+"""DDPGAgent: a thin adapter over ``stable_baselines3.DDPG`` with our agent surface.
+
+The baseline of thesis 4.1.3 (Fig. 4.9). Hyperparameters per env are those of
+rl-baselines3-zoo (``hyperparams/ddpg.yml``); anything not listed there is SB3's default.
+Training episodes are recorded with the same fields as :class:`BayesPolicySearchAgent`'s
+history (``episode``, ``return``, ``steps``, ``env_steps`` and, at evaluation points,
+``eval/mean_return`` from :func:`bayes_policy_search.evaluation.evaluate`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+from stable_baselines3 import DDPG
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+from bayes_policy_search.envs import ShapedRewardWrapper, check_env_spaces, get_env_spec, make_env
+from bayes_policy_search.evaluation import evaluate
+from bayes_policy_search.logger import Logger
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """rl-baselines3-zoo DDPG settings."""
+
+    n_timesteps: int = 20_000
+    """the zoo's training budget in env steps"""
+    noise_type: str = "normal"
+    """normal or ornstein-uhlenbeck exploration noise"""
+    noise_std: float = 0.1
+    gamma: float = 0.99
+    learning_rate: float = 1e-3
+    buffer_size: int = 1_000_000
+    learning_starts: int = 100
+    batch_size: int = 256
+    train_freq: int = 1
+    gradient_steps: int = 1
+    net_arch: tuple[int, ...] = (400, 300)
+    eval_every: int = 5
+    """evaluate (10 fixed-seed episodes) after every this many training episodes"""
+    eval_episodes: int = 10
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.noise_type not in ("normal", "ornstein-uhlenbeck"):
+            raise ValueError(
+                f"noise_type must be normal or ornstein-uhlenbeck, received {self.noise_type!r}"
+            )
+        for name in ("n_timesteps", "eval_every", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, received {getattr(self, name)}")
+
+
+ZOO_CONFIGS: dict[str, DDPGConfig] = {
+    "Pendulum-v1": DDPGConfig(
+        n_timesteps=20_000,
+        noise_type="normal",
+        noise_std=0.1,
+        gamma=0.98,
+        buffer_size=200_000,
+        learning_starts=10_000,
+    ),
+    "MountainCarContinuous-v0": DDPGConfig(
+        n_timesteps=300_000, noise_type="ornstein-uhlenbeck", noise_std=0.5
+    ),
+}
+
+
+class _EpisodeRecorder(BaseCallback):
+    """Records every finished training episode; evaluates at fixed points; stops at a budget."""
+
+    def __init__(self, agent: DDPGAgent, max_episodes: int | None) -> None:
+        super().__init__()
+        self.agent, self.max_episodes = agent, max_episodes
+        self.ret, self.steps = 0.0, 0
+
+    def _on_step(self) -> bool:
+        a = self.agent
+        self.ret += float(self.locals["rewards"][0])
+        self.steps += 1
+        if self.locals["dones"][0]:
+            a.num_episodes += 1
+            a.env_steps += self.steps
+            info: dict[str, Any] = {
+                "episode": a.num_episodes,
+                "return": self.ret,
+                "steps": self.steps,
+                "env_steps": a.env_steps,
+            }
+            if a.num_episodes % a.config.eval_every == 0:
+                info["eval/mean_return"] = evaluate(
+                    a, a.eval_env, episodes=a.config.eval_episodes
+                ).mean
+            a.history.append(info)
+            if a.logger is not None:
+                a.logger.scalar("rollout/episode_return", self.ret, a.num_episodes)
+                a.logger.scalar("rollout/env_steps", a.env_steps, a.num_episodes)
+                if "eval/mean_return" in info:
+                    a.logger.scalar("eval/mean_return", info["eval/mean_return"], a.num_episodes)
+            if a.callback is not None:
+                a.callback("episode", info)
+            self.ret, self.steps = 0.0, 0
+            if self.max_episodes is not None and a.num_episodes >= self.max_episodes:
+                return False
+        return True
+
+
+class DDPGAgent:
+    """SB3 DDPG with the surface of :class:`agents.bps.BayesPolicySearchAgent`."""
+
+    def __init__(
+        self,
+        env: str | gymnasium.Env,
+        config: DDPGConfig | None = None,
+        *,
+        seed: int = 0,
+        device: str = "cpu",
+        tensorboard_log: str | os.PathLike | None = None,
+        callback: Any = None,
+    ) -> None:
+        env_id = env if isinstance(env, str) else (env.spec.id if env.spec else "custom")
+        self.env_id = env_id
+        self.env = self._make(env)
+        self.eval_env = self._make(env_id) if isinstance(env, str) else self.env
+        check_env_spaces(self.env)
+        self.config = config or ZOO_CONFIGS.get(env_id, DDPGConfig())
+        self.seed, self.callback = int(seed), callback
+        c = self.config
+        A = self.env.action_space.shape[0]
+        if c.noise_type == "normal":
+            noise = NormalActionNoise(np.zeros(A), c.noise_std * np.ones(A))
+        else:
+            noise = OrnsteinUhlenbeckActionNoise(np.zeros(A), c.noise_std * np.ones(A))
+        self.model = DDPG(
+            "MlpPolicy",
+            self.env,
+            learning_rate=c.learning_rate,
+            buffer_size=c.buffer_size,
+            learning_starts=c.learning_starts,
+            batch_size=c.batch_size,
+            gamma=c.gamma,
+            train_freq=c.train_freq,
+            gradient_steps=c.gradient_steps,
+            action_noise=noise,
+            policy_kwargs={"net_arch": list(c.net_arch)},
+            seed=self.seed,
+            device=device,
+            verbose=0,
+            **c.extra,
+        )
+        self.num_episodes, self.env_steps = 0, 0
+        self.history: list[dict[str, Any]] = []
+        self.logger = Logger(tensorboard_log) if tensorboard_log is not None else None
+
+    @staticmethod
+    def _make(env: str | gymnasium.Env) -> gymnasium.Env:
+        if not isinstance(env, str):
+            return env
+        spec = get_env_spec(env)
+        made = make_env(env)
+        return ShapedRewardWrapper(made, spec.reward_fn) if spec.shaped else made
+
+    def learn(self, episodes: int | None = None, total_timesteps: int | None = None) -> DDPGAgent:
+        """Train until ``episodes`` training episodes in total (or ``total_timesteps`` more env
+        steps; default: the zoo budget)."""
+        if episodes is not None and episodes < 1:
+            raise ValueError(f"episodes must be >= 1, received {episodes}")
+        budget = total_timesteps or self.config.n_timesteps
+        if budget < 1:
+            raise ValueError(f"total_timesteps must be >= 1, received {budget}")
+        if episodes is not None:
+            budget = max(budget, 10_000_000)  # the episode count stops it
+            if self.num_episodes >= episodes:
+                return self
+        self.model.learn(
+            budget, callback=_EpisodeRecorder(self, episodes), reset_num_timesteps=False
+        )
+        if self.logger is not None:
+            self.logger.flush()
+        return self
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return self.model.predict(observation, state, episode_start, deterministic)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """SB3's zip at ``path`` plus ``path.meta.json`` (env id, seed, counters)."""
+        path = Path(path)
+        self.model.save(os.fspath(path))
+        meta = {
+            "env_id": self.env_id,
+            "seed": self.seed,
+            "num_episodes": self.num_episodes,
+            "env_steps": self.env_steps,
+        }
+        Path(os.fspath(path) + ".meta.json").write_text(json.dumps(meta))
+
+    @classmethod
+    def load(
+        cls, path: str | os.PathLike, env: str | gymnasium.Env | None = None, **kwargs: Any
+    ) -> DDPGAgent:
+        """Rebuild a saved agent. SB3's format uses pickle: load only files you trust."""
+        path = Path(path)
+        zip_path = path if path.suffix == ".zip" else Path(os.fspath(path) + ".zip")
+        meta_path = Path(os.fspath(path) + ".meta.json")
+        if not zip_path.exists() or not meta_path.exists():
+            raise FileNotFoundError(f"no DDPG checkpoint at {path} (.zip and .meta.json)")
+        meta = json.loads(meta_path.read_text())
+        agent = cls(env if env is not None else meta["env_id"], seed=meta["seed"], **kwargs)
+        agent.model = DDPG.load(os.fspath(zip_path), env=agent.env, device="cpu")
+        agent.num_episodes, agent.env_steps = meta["num_episodes"], meta["env_steps"]
+        return agent

@@ -1,0 +1,140 @@
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from agents import BayesPolicySearchAgent
+from tests.test_agent import tiny
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _state(agent):
+    return (
+        [h["return"] for h in agent.history],
+        agent.policy.get_flat(),
+        [a.copy() for a in agent.data["obs"]],
+    )
+
+
+def _same(a, b):
+    ra, pa, da = a
+    rb, pb, db = b
+    assert ra == rb
+    assert torch.equal(pa, pb)
+    assert len(da) == len(db) and all((x == y).all() for x, y in zip(da, db))
+
+
+def test_resume_continues_bit_for_bit(tmp_path):
+    cfg = tiny(episodes=4, eval_episodes=1)
+    full = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=5).learn(checkpoint_dir=tmp_path / "a")
+    part = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=5).learn(
+        2, checkpoint_dir=tmp_path / "b"
+    )
+    assert part.num_episodes == 2
+    resumed = BayesPolicySearchAgent.resume(tmp_path / "b").learn(checkpoint_dir=tmp_path / "b")
+    _same(_state(full), _state(resumed))
+
+
+def test_corrupt_last_checkpoint_falls_back_to_previous(tmp_path):
+    cfg = tiny(episodes=3, eval_episodes=0)
+    BayesPolicySearchAgent("Pendulum-v1", cfg, seed=1).learn(checkpoint_dir=tmp_path)
+    ckpt = tmp_path / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[:100])  # truncated
+    agent = BayesPolicySearchAgent.resume(tmp_path)
+    assert agent.num_episodes == 2  # the previous checkpoint
+    (tmp_path / "checkpoint.prev.pt").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="cannot resume"):
+        BayesPolicySearchAgent.resume(tmp_path)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (Path.touch, (Path(os.environ["EVIL_MARKER"]),))
+
+
+def test_checkpoint_that_would_run_code_is_refused(tmp_path, monkeypatch):
+    marker = tmp_path / "pwned"
+    monkeypatch.setenv("EVIL_MARKER", str(marker))
+    bad = tmp_path / "evil.pt"
+    with open(bad, "wb") as f:
+        pickle.dump({"format": "bayes-policy-search/agent/1", "x": _Evil()}, f)
+    with pytest.raises(ValueError, match="not a readable"):
+        BayesPolicySearchAgent.load(bad)
+    assert not marker.exists()
+
+
+def _train_cmd(logdir, *extra):
+    return [
+        sys.executable,
+        str(ROOT / "scripts" / "train.py"),
+        "--env",
+        "Pendulum-v1",
+        "--episodes",
+        "4",
+        "--horizon",
+        "4",
+        "--particles",
+        "3",
+        "--features",
+        "6",
+        "--reward-features",
+        "6",
+        "--popsize",
+        "4",
+        "--generations",
+        "15",
+        "--eval-episodes",
+        "1",
+        "--logdir",
+        str(logdir),
+        "--quiet",
+        *extra,
+    ]
+
+
+def _final_returns(run_dir):
+    agent = BayesPolicySearchAgent.load(run_dir / "agent.pt")
+    return [h["return"] for h in agent.history], agent.policy.get_flat()
+
+
+@pytest.mark.parametrize("kill_after_episodes", [1, 2])
+def test_kill_9_then_resume_equals_uninterrupted(tmp_path, kill_after_episodes):
+    ref = tmp_path / "ref"
+    subprocess.run(_train_cmd(ref), check=True, timeout=300)
+    (ref_dir,) = list(ref.iterdir())
+    logdir = tmp_path / "killed"
+    proc = subprocess.Popen(_train_cmd(logdir))
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        dirs = list(logdir.iterdir()) if logdir.exists() else []
+        ck = dirs[0] / "checkpoint.pt" if dirs else None
+        if ck is not None and ck.exists():
+            try:
+                n = BayesPolicySearchAgent.load(ck).num_episodes
+            except ValueError:  # caught mid-write: try again
+                n = 0
+            if n >= kill_after_episodes:
+                break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    (run_dir,) = list(logdir.iterdir())
+    subprocess.run(_train_cmd(logdir, "--resume", str(run_dir)), check=True, timeout=300)
+    r1, p1 = _final_returns(ref_dir)
+    r2, p2 = _final_returns(run_dir)
+    assert r1 == r2 and torch.equal(p1, p2)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    steps = [e.step for e in acc.Scalars("rollout/episode_return")]
+    assert steps == [1, 2, 3, 4]
