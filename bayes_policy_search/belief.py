@@ -40,6 +40,10 @@ from bayes_policy_search.models import blr
 from bayes_policy_search.models.regressor import BLRRegressor
 
 
+REFACTORIZE_EVERY = 1000
+"""A real-episode belief recomputes its Cholesky factor from its statistics this often."""
+
+
 class Prediction(NamedTuple):
     """What :meth:`TrackedPosterior.predict` computed, for :meth:`TrackedPosterior.observe`."""
 
@@ -192,6 +196,8 @@ class DenseBelief:
         phi = self.model.phi(self.model.normalize_inputs(x))  # (G, D)
         self.post = blr.update(self.post, phi, self.model.grouped(t_norm))
         self.steps += 1
+        if self.steps % REFACTORIZE_EVERY == 0:  # repair the round-off of many updates
+            self.post = blr.refactorize(self.post)
 
     def embedding_statistics(self, mean_proj: Tensor, cov_dirs: Tensor) -> tuple[Tensor, Tensor]:
         dw = (blr.posterior_mean(self.post) - self.w0).reshape(1, -1)

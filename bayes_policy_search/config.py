@@ -155,6 +155,13 @@ class BPSConfig:
 # Thesis chapter 4 settings (DESIGN.md table). MountainCar's reward model uses the seed code's
 # hand-set hyperparameters: a reward model fitted by LML on do-nothing data is confident that
 # the unexplored goal pays nothing, and the search stays at doing nothing (DESIGN.md).
+_BULLET: dict[str, Any] = {
+    "horizon": 150,
+    "particles": 7,
+    "features": 100,
+    "shared_covariance": True,
+    "reward_features": 100,
+}
 THESIS_CONFIGS: dict[str, BPSConfig] = {
     "Pendulum-v1": BPSConfig(
         env_id="Pendulum-v1", horizon=35, particles=30, features=50, reward_features=150
@@ -169,23 +176,13 @@ THESIS_CONFIGS: dict[str, BPSConfig] = {
         reward_inputs="sas",
         reward_prior=RewardPrior(),
     ),
+    # thesis 4.2: shared-covariance dynamics; D is not stated there, 100 is our choice. These
+    # two tasks are configured but their learning has not been checked yet.
     "InvertedPendulumBulletEnv-v0": BPSConfig(
-        env_id="InvertedPendulumBulletEnv-v0",
-        horizon=150,
-        particles=7,
-        features=100,
-        shared_covariance=True,
-        reward_features=100,
-        reward_inputs="sas",
+        env_id="InvertedPendulumBulletEnv-v0", reward_inputs="sas", **_BULLET
     ),
     "InvertedDoublePendulumBulletEnv-v0": BPSConfig(
-        env_id="InvertedDoublePendulumBulletEnv-v0",
-        horizon=150,
-        particles=7,
-        features=100,
-        shared_covariance=True,
-        reward_features=100,
-        reward_inputs="sas",
+        env_id="InvertedDoublePendulumBulletEnv-v0", reward_inputs="sa", **_BULLET
     ),
 }
 

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import torch
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -99,10 +100,32 @@ def build_config(args: argparse.Namespace):
     return config
 
 
-def make_progress(quiet: bool, t0: float):
+def make_progress(quiet: bool, t0: float, generations: int | None = None):
+    bar: list[tqdm] = []
+
     def progress(event: str, info: dict) -> None:
-        if quiet or event != "episode":
+        if quiet:
             return
+        if event == "generation":  # a CMA-ES progress bar per epoch, on stderr
+            if info["generation"] == 0:
+                bar[:] = [
+                    tqdm(
+                        total=generations,
+                        desc=f"epoch {info['episode'] + 1} CMA-ES",
+                        leave=False,
+                        unit="gen",
+                        dynamic_ncols=True,
+                    )
+                ]
+            if bar:
+                bar[0].update(1)
+                bar[0].set_postfix(best=f"{info['best']:.1f}", sigma=f"{info['sigma']:.2f}")
+            return
+        if event != "episode":
+            return
+        if bar:
+            bar[0].close()
+            bar.clear()
         parts = [f"episode {info['episode']:3d}", f"return {info['return']:9.2f}"]
         if "eval/mean_return" in info:
             parts.append(f"eval {info['eval/mean_return']:9.2f}")
@@ -152,12 +175,17 @@ def resume(args: argparse.Namespace, t0: float) -> int:
         raise SystemExit(f"error: {exc}") from None
     if not args.quiet:
         print(f"resuming {run_dir} after episode {agent.num_episodes}", flush=True)
+    return train_and_finish(agent, run_dir, t0, args.quiet)
+
+
+def train_and_finish(agent, run_dir: Path, t0: float, quiet: bool) -> int:
+    """Learn with a checkpoint after every episode; on Ctrl-C/SIGTERM keep the last one."""
     try:
         agent.learn(checkpoint_dir=run_dir)
     except KeyboardInterrupt:
         print(f"interrupted; continue with --resume {run_dir}", file=sys.stderr)
         return 130
-    return finish(agent, run_dir, t0, args.quiet)
+    return finish(agent, run_dir, t0, quiet)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -181,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir.mkdir(parents=True, exist_ok=False)
     (run_dir / "config.json").write_text(config.to_json())
 
-    progress = make_progress(args.quiet, t0)
+    progress = make_progress(args.quiet, t0, config.cmaes.generations)
 
     if args.agent == "ddpg":
         from agents.ddpg import DDPGAgent
@@ -216,12 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"error: {exc}") from None
         if not args.quiet:
             print(f"run dir {run_dir}", flush=True)
-        try:
-            agent.learn(checkpoint_dir=run_dir)
-        except KeyboardInterrupt:
-            print(f"interrupted; continue with --resume {run_dir}", file=sys.stderr)
-            return 130
-        return finish(agent, run_dir, t0, args.quiet)
+        return train_and_finish(agent, run_dir, t0, args.quiet)
     res = evaluate(reloaded, reloaded.env, episodes=max(1, config.eval_episodes))
     if not args.quiet:
         print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
