@@ -39,7 +39,6 @@ from torch import Tensor
 from bayes_policy_search.models import blr
 from bayes_policy_search.models.regressor import BLRRegressor
 
-
 REFACTORIZE_EVERY = 1000
 """A real-episode belief recomputes its Cholesky factor from its statistics this often."""
 
