@@ -252,11 +252,13 @@ def cholesky_rank_one_update(chol: Tensor, x: Tensor) -> Tensor:
     a_prev = torch.cat([torch.ones_like(a[..., :1]), a[..., :-1]], dim=-1)
     diag = torch.sqrt(a / a_prev)
     g = v / torch.sqrt(a * a_prev)
-    scaled = chol * v.unsqueeze(-2)  # column i is v_i L[:, i]
-    # suffix[:, k] = sum_{i > k} v_i L[:, i]  (reverse cumulative sum, excluding column k)
-    suffix = scaled.flip(-1).cumsum(-1).flip(-1) - scaled
-    new = chol * diag.unsqueeze(-2) + suffix * g.unsqueeze(-2)
-    return torch.tril(new)
+    # suffix[:, k] = sum_{i > k} v_i L[:, i] = (row total) - (inclusive prefix sum). The work is
+    # memory-bound passes over (..., D, D), so they are kept few and in place. Above the
+    # diagonal the prefix sum already holds the whole row, so the result there is exactly 0.
+    suffix = (chol * v.unsqueeze(-2)).cumsum_(-1)
+    suffix.neg_().add_(suffix[..., -1:].neg())  # -(prefix) + total, total = -(-prefix)[-1]
+    new = chol * diag.unsqueeze(-2)
+    return new.addcmul_(suffix, g.unsqueeze(-2))
 
 
 def update(post: BLRPosterior, phi: Tensor, y: Tensor) -> BLRPosterior:
