@@ -102,7 +102,7 @@ def plot(csv_path: Path, png_path: Path, env_id: str) -> None:
         ax.fill_between(eps, mean - std, mean + std, alpha=0.25)
     ax.set_xlabel("real episode")
     ax.set_ylabel("episode return")
-    ax.set_title(f"{env_id}: training episode return (mean +- std)")
+    ax.set_title(f"{env_id}\ntraining episode return, mean and std over seeds", fontsize=10)
     ax.legend()
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
