@@ -119,28 +119,26 @@ class BayesPolicySearchAgent:
         if config.reward == "learned":
             r_in = S + A + (S if config.reward_inputs == "sas" else 0)
             prior = config.reward_prior
+            # hand-set hyperparameters are in raw reward units: no target standardisation, and
+            # the regressor's own noise floor (the config's is for standardised units)
             if prior is None:
-                self.reward_model = BLRRegressor(
-                    r_in,
-                    1,
-                    config.reward_features,
-                    kernel=config.kernel,
-                    noise_std_floor=config.noise_std_floor,
-                    seed=self.seed + 1,
-                )
+                extra = {"noise_std_floor": config.noise_std_floor}
             else:
-                self.reward_model = BLRRegressor(
-                    r_in,
-                    1,
-                    config.reward_features,
-                    kernel=config.kernel,
-                    lengthscale=prior.lengthscale,
-                    signal_std=prior.signal_std,
-                    noise_std=prior.noise_std,
-                    prior_std=prior.prior_std,
-                    normalize_targets=False,
-                    seed=self.seed + 1,
-                )
+                extra = {
+                    "lengthscale": prior.lengthscale,
+                    "signal_std": prior.signal_std,
+                    "noise_std": prior.noise_std,
+                    "prior_std": prior.prior_std,
+                    "normalize_targets": False,
+                }
+            self.reward_model = BLRRegressor(
+                r_in,
+                1,
+                config.reward_features,
+                kernel=config.kernel,
+                seed=self.seed + 1,
+                **extra,
+            )
         self.belief_dim = (config.belief_dim or S) if config.belief_input else 0
         low = torch.as_tensor(env.action_space.low, dtype=torch.float64)
         high = torch.as_tensor(env.action_space.high, dtype=torch.float64)
