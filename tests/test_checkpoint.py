@@ -138,3 +138,84 @@ def test_kill_9_then_resume_equals_uninterrupted(tmp_path, kill_after_episodes):
     acc.Reload()
     steps = [e.step for e in acc.Scalars("rollout/episode_return")]
     assert steps == [1, 2, 3, 4]
+
+
+_KILL_WORKER = r"""
+import os, signal, sys
+import torch
+import agents.bps as bps
+from agents import BayesPolicySearchAgent
+from tests.test_agent import tiny
+
+phase, directory = sys.argv[1], sys.argv[2]
+agent = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=4, eval_episodes=1), seed=5)
+
+
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+if phase == "fit":  # during the third epoch's model fit
+    orig_fit, calls = agent.dynamics.fit, [0]
+
+    def fit(*a, **k):
+        calls[0] += 1
+        if calls[0] == 2:
+            die()
+        return orig_fit(*a, **k)
+
+    agent.dynamics.fit = fit
+elif phase == "cmaes":  # mid-CMA-ES of the third episode's epoch
+    agent.callback = lambda ev, info: (
+        die() if ev == "generation" and info["episode"] == 2 and info["generation"] == 1 else None)
+elif phase == "episode":  # mid real episode 3: after episode 2's 25-step evaluation, step 10
+    orig_observe, steps = agent.observe, [0]
+
+    def observe(*a):
+        if agent.num_episodes == 2:
+            steps[0] += 1
+            if steps[0] == 25 + 10:
+                die()
+        return orig_observe(*a)
+
+    agent.observe = observe
+elif phase == "write":  # half-way through writing the third checkpoint
+    orig_save, saves = torch.save, [0]
+
+    def save(obj, f, *a, **k):
+        saves[0] += 1
+        if saves[0] == 3:
+            import io
+            buf = io.BytesIO()
+            orig_save(obj, buf)
+            f.write(buf.getvalue()[: len(buf.getvalue()) // 2])
+            f.flush()
+            die()
+        return orig_save(obj, f, *a, **k)
+
+    bps.torch.save = save
+agent.learn(checkpoint_dir=directory)
+"""
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    d = tmp_path_factory.mktemp("full")
+    cfg = tiny(episodes=4, eval_episodes=1)
+    return _state(BayesPolicySearchAgent("Pendulum-v1", cfg, seed=5).learn(checkpoint_dir=d))
+
+
+@pytest.mark.parametrize("phase", ["fit", "cmaes", "episode", "write"])
+def test_kill_9_in_each_phase_then_resume_is_identical(tmp_path, phase, uninterrupted):
+    proc = subprocess.run(
+        [sys.executable, "-c", _KILL_WORKER, phase, str(tmp_path)],
+        cwd=ROOT,
+        timeout=300,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr  # it really was killed mid-run
+    resumed = BayesPolicySearchAgent.resume(tmp_path)
+    assert resumed.num_episodes == 2
+    resumed.learn(checkpoint_dir=tmp_path)
+    _same(uninterrupted, _state(resumed))
