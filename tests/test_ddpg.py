@@ -127,3 +127,18 @@ def test_compare_script_bad_input(tmp_path):
         args = ["--out", str(tmp_path / "o")] if "--out" not in extra else []
         proc = subprocess.run(base + extra + args, capture_output=True, text=True, timeout=60)
         assert proc.returncode != 0 and msg in proc.stderr, (extra, proc.stderr)
+
+
+def test_compare_script_reports_a_crashed_worker(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, str(root / "scripts" / "compare.py"), "--env", "Pendulum-v9",
+           "--agents", "ddpg", "--seeds", "3", "--episodes", "1", "--workers", "1",
+           "--out", str(tmp_path / "cmp")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1
+    assert "FAILED (ddpg, seed 3)" in proc.stderr and "Pendulum-v1" in proc.stderr
+    assert (tmp_path / "cmp" / "runs.csv").read_text().startswith("agent,seed")
