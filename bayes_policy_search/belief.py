@@ -97,8 +97,9 @@ class TrackedPosterior:
         self.x_mean, self.x_std = model.x_mean.to(**kw), model.x_std.to(**kw)
         self.capacity = int(capacity) if self.track else 0
         H, B = self.capacity, self.batch
-        self.u_hist = torch.zeros(G, B, D, H, **kw)  # U_t, D-major
-        self.u_hist_t = torch.zeros(G, B, H, D, **kw)  # U_t^T, t-major
+        # U_t^T, t-major: appending u is a contiguous write (a D-major copy for the first
+        # product cost more in its strided writes than it saved, BENCHMARKS.md)
+        self.u_hist_t = torch.zeros(G, B, H, D, **kw)
         self.v = self.v0.unsqueeze(1).expand(G, B, D, M).clone()  # whitened means
         self.steps = 0
         # embedding statistics (see BeliefEmbedding), registered before the first update
@@ -120,10 +121,11 @@ class TrackedPosterior:
         g = psi
         t = self.steps
         if t > 0:
-            # c = U^T psi and U c as row-vector x matrix products, each against the layout
-            # that makes it one: (1 x D)(D x t) and (1 x t)(t x D)
-            coef = psi.unsqueeze(-2) @ self.u_hist[..., :t]  # (G, B, 1, t)
-            g = psi - (coef @ self.u_hist_t[..., :t, :]).squeeze(-2)  # (I - U U^T) psi
+            # c = U^T psi and U c as row-vector x matrix products against the one t-major
+            # history: (1 x D)(D x t) through a transposed view, then (1 x t)(t x D)
+            hist = self.u_hist_t[..., :t, :]  # (G, B, t, D)
+            coef = psi.unsqueeze(-2) @ hist.mT  # (G, B, 1, t)
+            g = psi - (coef @ hist).squeeze(-2)  # (I - U U^T) psi
         quad = (g * psi).sum(-1).clamp_min(0.0)
         mean = (psi.unsqueeze(-1) * self.v).sum(-2)  # (G, B, M)
         return Prediction(mean, quad, psi, g)
@@ -144,9 +146,8 @@ class TrackedPosterior:
         d = torch.sqrt(1.0 + pred.quad).unsqueeze(-1)  # (G, B, 1)
         u = pred.coef / d
         beta = (y - pred.mean) / d  # (G, B, M)
-        self.u_hist[..., t] = u
         self.u_hist_t[..., t, :] = u
-        self.v = self.v + u.unsqueeze(-1) * beta.unsqueeze(-2)
+        self.v += u.unsqueeze(-1) * beta.unsqueeze(-2)
         if self.probes is not None:
             pu = u @ self.probes  # (G, B, M * K + K)
             K, M = self.embed_dim, self.num_targets

@@ -135,9 +135,22 @@ def test_compare_script_reports_a_crashed_worker(tmp_path):
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    cmd = [sys.executable, str(root / "scripts" / "compare.py"), "--env", "Pendulum-v9",
-           "--agents", "ddpg", "--seeds", "3", "--episodes", "1", "--workers", "1",
-           "--out", str(tmp_path / "cmp")]
+    cmd = [
+        sys.executable,
+        str(root / "scripts" / "compare.py"),
+        "--env",
+        "Pendulum-v9",
+        "--agents",
+        "ddpg",
+        "--seeds",
+        "3",
+        "--episodes",
+        "1",
+        "--workers",
+        "1",
+        "--out",
+        str(tmp_path / "cmp"),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1
     assert "FAILED (ddpg, seed 3)" in proc.stderr and "Pendulum-v1" in proc.stderr
