@@ -194,9 +194,81 @@ def bench_generation(args: argparse.Namespace) -> None:
             )
 
 
+def bench_scaling(args: argparse.Namespace) -> None:
+    """Time per generation (tracking on) as C x P, H and D grow, one axis at a time around the
+    Pendulum thesis config; fits the log-log slope of each axis; writes docs/scaling.png."""
+    from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search.config import thesis_config
+
+    base = {"particles": 30, "horizon": 35, "features": 50}
+    axes = {
+        "particles": [8, 30, 120, 480],  # C = 16, so C x P = 128 .. 7680
+        "horizon": [10, 35, 70, 140],
+        "features": [32, 64, 128, 256, 512],
+    }
+    results: dict[str, list[tuple[int, float]]] = {}
+    print("| axis | value | C x P | H | D (dynamics and reward) | ms / generation |")
+    print("|---|---|---|---|---|---|")
+    for axis, values in axes.items():
+        results[axis] = []
+        for v in values:
+            cfg = {**base, axis: v}
+            config = thesis_config(
+                "Pendulum-v1",
+                episodes=1,
+                eval_episodes=0,
+                fit_iterations=5,
+                particles=cfg["particles"],
+                horizon=cfg["horizon"],
+                features=cfg["features"],
+                reward_features=cfg["features"],
+            )
+            agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0).learn()
+            agent.fit_models()
+            eng = agent.rollout_engine()
+            gen = torch.Generator().manual_seed(1)
+            C = config.cmaes.popsize
+            th = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
+            s0 = agent.sample_start_states(config.particles)
+            nz = eng.draw_noise(config.particles, gen)
+            ms = 1e3 * median_time(
+                lambda e=eng, t=th, s=s0, n=nz: e.evaluate(t, s, n), args.repeats, 1
+            )
+            results[axis].append((v, ms))
+            print(
+                f"| {axis} | {v} | {C * cfg['particles']} | {cfg['horizon']} | "
+                f"{cfg['features']} | {ms:.0f} |",
+                flush=True,
+            )
+    print("\n| axis | fitted exponent (log-log slope) |\n|---|---|")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    fig, axs = plt.subplots(1, 3, figsize=(11, 3.4))
+    labels = {"particles": "C x P (C = 16)", "horizon": "H", "features": "D"}
+    for ax, (axis, pts) in zip(axs, results.items()):
+        x = np.array([p[0] * (16 if axis == "particles" else 1) for p in pts], dtype=float)
+        y = np.array([p[1] for p in pts])
+        slope = np.polyfit(np.log(x), np.log(y), 1)[0]
+        print(f"| {labels[axis]} | {slope:.2f} |")
+        ax.loglog(x, y, "o-")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xlabel(labels[axis])
+        ax.set_title(f"slope {slope:.2f}", fontsize=10)
+    axs[0].set_ylabel("ms per generation")
+    fig.suptitle("Pendulum config, tracking on, float64, 1 thread", fontsize=10)
+    fig.tight_layout()
+    out = Path(__file__).resolve().parents[1] / "docs" / "scaling.png"
+    fig.savefig(out, dpi=90)
+    print(f"\nwrote {out}")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("what", choices=["blr", "generation"])
+    p.add_argument("what", choices=["blr", "generation", "scaling"])
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--envs", nargs="+", default=["Pendulum-v1", "MountainCarContinuous-v0"])
@@ -207,7 +279,7 @@ def main() -> int:
         f"# {args.what}: torch {torch.__version__}, {args.threads} thread(s), "
         f"{platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}"
     )
-    {"blr": bench_blr, "generation": bench_generation}[args.what](args)
+    {"blr": bench_blr, "generation": bench_generation, "scaling": bench_scaling}[args.what](args)
     return 0
 
 
