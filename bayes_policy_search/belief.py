@@ -6,19 +6,26 @@ it has just imagined (``BayesUpdate``). All particles start from the fitted post
 precision ``A_0 = L_0 L_0^T``.
 
 **Rollouts** (:class:`TrackedPosterior`) work in whitened coordinates ``psi = L_0^-1 phi``, in
-which the fitted precision is the identity. After ``t`` updates with ``Psi_t = [psi_1..psi_t]``
-(D x t) the precision is ``I + Psi_t Psi_t^T`` and, by the Woodbury identity, for a new ``psi``
+which the fitted precision is the identity. After ``t`` updates with ``psi_1 .. psi_t`` the
+inverse precision is, by repeated rank-one (Sherman-Morrison) updates,
 
-    phi^T A_t^-1 phi = |psi|^2 - |c|^2,   c = L_K^-1 Psi_t^T psi,   L_K L_K^T = I + Psi_t^T Psi_t
+    (I + sum_j psi_j psi_j^T)^-1 = I - U_t U_t^T,   u_j = g_j / sqrt(1 + psi_j^T g_j),
+    g_j = (I - U_{j-1} U_{j-1}^T) psi_j,
 
-where ``L_K`` is the Cholesky factor of a t x t matrix that is >= I, grown by one row per update
-(the new row is ``[c^T, sqrt(1 + phi^T A_t^-1 phi)]``). Only ``L_K^-1`` is stored (its norm is
-<= 1, so applying it is stable); the mean is ``psi^T (v_0 + sum_j u_j beta_j) = psi^T v_0 +
-c^T beta`` with ``beta_j = (y_j - mean_j) / sqrt(1 + quad_j)``. Per particle and step this costs
-one pass over the O(t D) history plus O(t^2), with no D x D matrix per particle (memory
-O(H D + H^2) per particle). It is the Cholesky rank-one update of thesis 3.3 carried out in the
-t-dimensional dual space: a Sherman-Morrison recursion on ``A^-1`` instead (tried first) lost
-positive definiteness in float32 within 20 steps and blew up.
+so for a new ``psi``: ``phi^T A_t^-1 phi = psi^T g`` with ``g = psi - U_t (U_t^T psi)``, and the
+whitened mean ``v = L_0^T w`` follows the recursive least-squares form of the same update,
+``v_t = v_{t-1} + u_t (y_t - psi_t^T v_{t-1}) / sqrt(1 + psi_t^T g_t)``. Per particle and step
+this is one GEMM against the shared ``L_0^-1`` plus O(t D) for the two products with the
+history, and no D x D matrix per particle (memory O(H D) per particle). It is algebraically the
+posterior that :func:`bayes_policy_search.models.blr.update` computes with a Cholesky factor
+(thesis 3.3); tests check the two against each other and against a refit.
+
+Whitening is what makes this usable: the same recursion run on ``A_0^-1`` itself, whose
+entries reach ``1 / ridge``, lost positive definiteness within 20 steps in float32 and
+disagreed in float64 on an ill-conditioned fit. (A dual form was tried too, a t x t Cholesky
+factor of ``I + Psi_t^T Psi_t`` grown by one row per step; it was slower, see BENCHMARKS.md.)
+In float32 even the whitened form breaks down on badly conditioned fits, so rollouts default
+to float64.
 
 **Real episodes** (:class:`DenseBelief`, one particle) keep the full Cholesky factor and use
 :func:`bayes_policy_search.models.blr.update` (thesis 3.3), O(D^2) per step whatever the episode
@@ -165,10 +172,11 @@ class TrackedPosterior:
         K = cov_dirs.shape[-1]
         if self.probes is None:
             if self.steps > 0:
-                raise RuntimeError("embedding_statistics must first be called before any update")
+                raise RuntimeError("call embedding_statistics once before the first update")
             kw = {"dtype": self.dtype, "device": self.device}
             pw = mean_proj.to(**kw).reshape(G, D, M * K)
-            # p^T (w_t - w_0) = (L_0^-1 p)^T (v_t - v_0) and r^T A^-1 r = |(L_0^-1 r)^T ...|
+            # p^T (w_t - w_0) = (L_0^-1 p)^T (v_t - v_0), and
+            # r^T (A_0^-1 - A_t^-1) r = sum_j ((L_0^-1 r)^T u_j)^2
             self.probes = self.whiten @ torch.cat([pw, cov_dirs.to(**kw)], -1)
             self.mean_acc = torch.zeros(G, self.batch, K, **kw)
             self.cov_acc = torch.zeros(G, self.batch, K, **kw)
