@@ -82,7 +82,8 @@ class BPSConfig:
     cmaes: CMAESConfig = field(default_factory=CMAESConfig)
     """CMA-ES settings (sigma0, popsize, generations per epoch, report)"""
     rollout_dtype: str = "float64"
-    """float32 or float64 for imagined rollouts (fits are always float64)"""
+    """float32 or float64 for imagined rollouts (fits are always float64). float32 is faster but
+    breaks down on badly conditioned fitted posteriors (NaN fitness, then a FloatingPointError)"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
