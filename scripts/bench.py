@@ -266,9 +266,57 @@ def bench_scaling(args: argparse.Namespace) -> None:
     print(f"\nwrote {out}")
 
 
+def bench_breakdown(args: argparse.Namespace) -> None:
+    """Where a Pendulum generation (tracking on) spends its time, by wrapping engine methods."""
+    import collections
+
+    from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search import belief
+    from bayes_policy_search.config import thesis_config
+
+    cfg = thesis_config("Pendulum-v1", episodes=1, eval_episodes=0)
+    agent = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=0).learn()
+    agent.fit_models()
+    eng = agent.rollout_engine()
+    gen = torch.Generator().manual_seed(1)
+    th = torch.randn(cfg.cmaes.popsize, agent.policy.num_params, generator=gen, dtype=torch.float64)
+    s0 = agent.sample_start_states(cfg.particles)
+    nz = eng.draw_noise(cfg.particles, gen)
+    acc: dict[str, float] = collections.defaultdict(float)
+
+    def wrap(owner, name, key):
+        f = getattr(owner, name)
+
+        def timed(*a, **k):
+            t0 = time.perf_counter()
+            out = f(*a, **k)
+            acc[key] += time.perf_counter() - t0
+            return out
+
+        setattr(owner, name, timed)
+
+    wrap(belief.TrackedPosterior, "predict", "TrackedPosterior.predict (history products)")
+    wrap(belief.TrackedPosterior, "observe", "TrackedPosterior.observe (updates, probes)")
+    wrap(belief.TrackedPosterior, "features", "TrackedPosterior.features (cos, whitening GEMM)")
+    wrap(type(agent.policy), "population_forward", "policy population forward")
+    wrap(belief.BeliefEmbedding, "__call__", "belief embedding")
+    for _ in range(2):
+        eng.evaluate(th, s0, nz)
+    acc.clear()
+    total = 0.0
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        eng.evaluate(th, s0, nz)
+        total += time.perf_counter() - t0
+    print(f"total: {1e3 * total / args.repeats:.0f} ms per generation (mean of {args.repeats})")
+    print("| part | ms / generation | share |\n|---|---|---|")
+    for k, v in sorted(acc.items(), key=lambda kv: -kv[1]):
+        print(f"| {k} | {1e3 * v / args.repeats:.0f} | {100 * v / total:.0f}% |")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("what", choices=["blr", "generation", "scaling"])
+    p.add_argument("what", choices=["blr", "generation", "scaling", "breakdown"])
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--envs", nargs="+", default=["Pendulum-v1", "MountainCarContinuous-v0"])
@@ -279,7 +327,12 @@ def main() -> int:
         f"# {args.what}: torch {torch.__version__}, {args.threads} thread(s), "
         f"{platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}"
     )
-    {"blr": bench_blr, "generation": bench_generation, "scaling": bench_scaling}[args.what](args)
+    {
+        "blr": bench_blr,
+        "generation": bench_generation,
+        "scaling": bench_scaling,
+        "breakdown": bench_breakdown,
+    }[args.what](args)
     return 0
 
 

@@ -170,32 +170,26 @@ def test_nan_observation_in_predict():
         agent.predict(np.zeros(4))
 
 
+def tiny_train_cmd(logdir, episodes=2, generations=2, *extra):
+    """A `scripts/train.py` command line with a tiny budget (shared with test_checkpoint)."""
+    flags = {
+        "--env": "Pendulum-v1",
+        "--episodes": episodes,
+        "--horizon": 4,
+        "--particles": 3,
+        "--features": 6,
+        "--reward-features": 6,
+        "--popsize": 4,
+        "--generations": generations,
+        "--eval-episodes": 1,
+        "--logdir": logdir,
+    }
+    args = [str(x) for kv in flags.items() for x in kv]
+    return [sys.executable, str(ROOT / "scripts" / "train.py"), *args, "--quiet", *extra]
+
+
 def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
-    cmd = [
-        sys.executable,
-        str(ROOT / "scripts" / "train.py"),
-        "--env",
-        "Pendulum-v1",
-        "--episodes",
-        "2",
-        "--horizon",
-        "4",
-        "--particles",
-        "2",
-        "--features",
-        "6",
-        "--reward-features",
-        "6",
-        "--popsize",
-        "4",
-        "--generations",
-        "2",
-        "--eval-episodes",
-        "1",
-        "--logdir",
-        str(tmp_path),
-        "--quiet",
-    ]
+    cmd = tiny_train_cmd(tmp_path)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     (run_dir,) = list(tmp_path.iterdir())

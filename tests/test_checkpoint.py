@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from agents import BayesPolicySearchAgent
-from tests.test_agent import tiny
+from tests.test_agent import tiny, tiny_train_cmd
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,32 +73,7 @@ def test_checkpoint_that_would_run_code_is_refused(tmp_path, monkeypatch):
 
 
 def _train_cmd(logdir, *extra):
-    return [
-        sys.executable,
-        str(ROOT / "scripts" / "train.py"),
-        "--env",
-        "Pendulum-v1",
-        "--episodes",
-        "4",
-        "--horizon",
-        "4",
-        "--particles",
-        "3",
-        "--features",
-        "6",
-        "--reward-features",
-        "6",
-        "--popsize",
-        "4",
-        "--generations",
-        "15",
-        "--eval-episodes",
-        "1",
-        "--logdir",
-        str(logdir),
-        "--quiet",
-        *extra,
-    ]
+    return tiny_train_cmd(logdir, 4, 15, *extra)
 
 
 def _final_returns(run_dir):
@@ -145,7 +120,7 @@ import os, signal, sys
 import torch
 import agents.bps as bps
 from agents import BayesPolicySearchAgent
-from tests.test_agent import tiny
+from tests.test_agent import tiny, tiny_train_cmd
 
 phase, directory = sys.argv[1], sys.argv[2]
 agent = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=4, eval_episodes=1), seed=5)
