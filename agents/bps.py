@@ -350,12 +350,24 @@ class BayesPolicySearchAgent:
         )
 
     def sample_start_states(self, num: int) -> Tensor:
-        """``(num, S)`` draws of the initial state distribution (Algorithm 2, line 2)."""
-        if self.start_state_fn is not None:
-            return self.start_state_fn(num, self.rollout_generator).to(torch.float64)
-        init = torch.as_tensor(np.stack(self.initial_obs))
-        idx = torch.randint(len(init), (num,), generator=self.rollout_generator)
-        return init[idx]
+        """``(num, S)`` start states of imagined rollouts: draws of the initial state
+        distribution (Algorithm 2, line 2), of which a fraction ``config.visited_starts`` are
+        replaced by states of the real episodes so far (uniformly over all steps)."""
+        n_visited = round(num * self.config.visited_starts) if self.data["obs"] else 0
+        n_init = num - n_visited
+        parts = []
+        if n_init > 0:
+            if self.start_state_fn is not None:
+                parts.append(self.start_state_fn(n_init, self.rollout_generator).to(torch.float64))
+            else:
+                init = torch.as_tensor(np.stack(self.initial_obs))
+                idx = torch.randint(len(init), (n_init,), generator=self.rollout_generator)
+                parts.append(init[idx].to(torch.float64))
+        if n_visited > 0:
+            visited = torch.as_tensor(np.concatenate(self.data["obs"], 0))
+            idx = torch.randint(len(visited), (n_visited,), generator=self.rollout_generator)
+            parts.append(visited[idx].to(torch.float64))
+        return torch.cat(parts, 0)
 
     def _epoch(self) -> None:
         c = self.config

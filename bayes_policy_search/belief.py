@@ -6,26 +6,35 @@ it has just imagined (``BayesUpdate``). All particles start from the fitted post
 precision ``A_0 = L_0 L_0^T``.
 
 **Rollouts** (:class:`TrackedPosterior`) work in whitened coordinates ``psi = L_0^-1 phi``, in
-which the fitted precision is the identity. After ``t`` updates with ``psi_1 .. psi_t`` the
-inverse precision is, by repeated rank-one (Sherman-Morrison) updates,
+which the fitted precision is the identity and ``phi^T A_0^-1 phi = |psi|^2``. After ``t``
+updates with ``psi_1 .. psi_t`` the inverse of the whitened precision is, by repeated rank-one
+(Sherman-Morrison) updates,
 
-    (I + sum_j psi_j psi_j^T)^-1 = I - U_t U_t^T,   u_j = g_j / sqrt(1 + psi_j^T g_j),
-    g_j = (I - U_{j-1} U_{j-1}^T) psi_j,
+    (I + sum_j psi_j psi_j^T)^-1 = I - U_t^T U_t,   u_j = g_j / d_j,  d_j = sqrt(1 + psi_j^T g_j),
+    g_j = (I - U_{j-1}^T U_{j-1}) psi_j,
 
-so for a new ``psi``: ``phi^T A_t^-1 phi = psi^T g`` with ``g = psi - U_t (U_t^T psi)``, and the
-whitened mean ``v = L_0^T w`` follows the recursive least-squares form of the same update,
-``v_t = v_{t-1} + u_t (y_t - psi_t^T v_{t-1}) / sqrt(1 + psi_t^T g_t)``. Per particle and step
-this is one GEMM against the shared ``L_0^-1`` plus O(t D) for the two products with the
-history, and no D x D matrix per particle (memory O(H D) per particle). It is algebraically the
-posterior that :func:`bayes_policy_search.models.blr.update` computes with a Cholesky factor
-(thesis 3.3); tests check the two against each other and against a refit.
+(rows ``u_j`` of ``U_t``), so for a new ``psi``, with ``c = U_t psi``:
 
-Whitening is what makes this usable: the same recursion run on ``A_0^-1`` itself, whose
-entries reach ``1 / ridge``, lost positive definiteness within 20 steps in float32 and
-disagreed in float64 on an ill-conditioned fit. (A dual form was tried too, a t x t Cholesky
-factor of ``I + Psi_t^T Psi_t`` grown by one row per step; it was slower, see BENCHMARKS.md.)
-In float32 even the whitened form breaks down on badly conditioned fits, so rollouts default
-to float64.
+    phi^T A_t^-1 phi = |psi|^2 - |c|^2,   phi^T w_t = phi^T w_0 + c^T z_t,
+    z_j = (y_j - mean_j) / d_j,
+
+and the update appends ``u = (psi - U_t^T c) / d`` to ``U`` and ``z`` to ``z_t``: the rank-one
+update of thesis eq. 3.3, one observation at a time. Per particle and step that is one GEMM row
+against the shared ``L_0^-1`` plus two passes over the ``t x D`` history, and no D x D matrix
+per particle (memory O(H D) per particle). The history passes are the memory-bound part of a
+rollout. A dual form (store ``psi_j`` and ``R_t = chol(I + Psi_t Psi_t^T)^-1``: one pass over
+the features plus O(t^2)) moves fewer bytes but needs five batched products of tiny matrices per
+step instead of two, and was slower here (346 vs 320 ms per Pendulum generation, BENCHMARKS.md).
+
+Precision: only the history (the rows ``g_j = d_j u_j``, the memory-bound part) and its two
+products run in ``dtype``. The whitened features ``psi``, ``|psi|^2``, the means (``phi^T w_0``
+from the raw features, plus ``c^T z``) and the states are always float64. On an ill-conditioned
+fit the whitening itself needs float64: ``L_0^-1`` has entries up to ``1 / sqrt(ridge)``, and a
+float32 ``psi`` there moved the fitness by 20 % (tests/test_rollout.py), while with float32 only
+in the history the fitness stays within 1e-3 of its own Monte Carlo standard error. The history
+is benign in float32 because whitening bounds it: ``|u_j| <= 1`` (``I - U^T U`` is a covariance
+between 0 and I). The same recursion run on ``A_0^-1`` itself (entries up to ``1 / ridge``) lost
+positive definiteness within 20 steps in float32.
 
 **Real episodes** (:class:`DenseBelief`, one particle) keep the full Cholesky factor and use
 :func:`bayes_policy_search.models.blr.update` (thesis 3.3), O(D^2) per step whatever the episode
@@ -50,13 +59,19 @@ REFACTORIZE_EVERY = 1000
 """A real-episode belief recomputes its Cholesky factor from its statistics this often."""
 
 
+class Features(NamedTuple):
+    """What :meth:`TrackedPosterior.features` computed, for :meth:`TrackedPosterior.predict`."""
+
+    psi: Tensor  # (G, B, D) whitened features L_0^-1 phi (float64)
+    mean0: Tensor  # (G, B, M) phi^T w_0, the mean under the fitted posterior (float64)
+
+
 class Prediction(NamedTuple):
     """What :meth:`TrackedPosterior.predict` computed, for :meth:`TrackedPosterior.observe`."""
 
-    mean: Tensor  # (G, B, M) predictive mean of the normalised targets
+    mean: Tensor  # (G, B, M) predictive mean of the normalised targets (float64)
     quad: Tensor  # (G, B) phi^T A_t^-1 phi; predictive variance is noise_var (1 + quad)
-    psi: Tensor  # (G, B, D) whitened features
-    coef: Tensor  # (G, B, D) g = (I - U_t U_t^T) psi = L_0^T A_t^-1 phi
+    g: Tensor  # (G, B, D) (I - U_t^T U_t) psi, the next history row once observed
 
 
 class TrackedPosterior:
@@ -65,11 +80,17 @@ class TrackedPosterior:
     Shapes: ``G`` groups, ``D`` features, ``M`` targets per group (see
     :class:`~bayes_policy_search.models.regressor.BLRRegressor`).
 
+    The history keeps ``g_j = d_j u_j`` (unnormalised rows) with ``1 / d_j^2`` beside them, so
+    that a step is ``k = G_t psi``, ``c_j = k_j / d_j`` and ``g = psi - G_t^T (k / d^2)`` (one
+    fused ``baddbmm``); nothing D-dimensional is rescaled per step.
+
     Args:
         model: a fitted regressor; its posterior is the common starting point.
         batch: B, the number of particles (e.g. ``C * P``).
         capacity: the most updates this state will take (the horizon H).
         track: if False, :meth:`observe` is a no-op (the thesis's "sans hyperstate" ablation).
+        dtype: of the whitened features and the history (float32 halves the memory traffic
+            that dominates a rollout); means and variances are float64 whatever this is.
     """
 
     def __init__(
@@ -86,28 +107,32 @@ class TrackedPosterior:
         self.batch, self.track = int(batch), bool(track)
         self.dtype, self.device = dtype, torch.device(device)
         kw = {"dtype": dtype, "device": self.device}
+        kw64 = {"dtype": torch.float64, "device": self.device}
         G, D, M = model.num_groups, model.num_features, model.targets_per_group
         self.num_groups, self.num_features, self.num_targets = G, D, M
         chol = post.chol.detach()
         eye = torch.eye(D, dtype=chol.dtype, device=chol.device).expand(G, D, D)
         whiten = torch.linalg.solve_triangular(chol, eye, upper=False)  # L_0^-1, in float64
-        self.whiten = whiten.to(**kw)  # (G, D, D)
-        self.whiten_t = self.whiten.transpose(-1, -2).contiguous()
-        v0 = torch.linalg.solve_triangular(chol, post.phi_t_y.detach(), upper=False)
-        self.v0 = v0.to(**kw)  # (G, D, M): whitened mean L_0^T w_N = L_0^-1 Phi^T y
-        self.noise_var = post.noise_var.detach().to(**kw)  # (G,)
-        self.trace0 = whiten.pow(2).sum((-2, -1)).to(**kw)  # tr(A_0^-1) = |L_0^-1|_F^2
+        self.whiten = whiten  # (G, D, D) float64, for the embedding probes
         feats = model.features
-        self.freq_t = feats.scaled_frequencies().detach().to(**kw).transpose(-1, -2)  # (G,in,D)
-        self.phase = feats.phase.to(**kw).unsqueeze(1)  # (G, 1, D)
-        self.amp = (feats.signal_std.detach() * math.sqrt(2.0 / D)).to(**kw)[:, None, None]
-        self.x_mean, self.x_std = model.x_mean.to(**kw), model.x_std.to(**kw)
+        amp = feats.signal_std.detach().to(torch.float64) * math.sqrt(2.0 / D)  # (G,)
+        # phi = amp cos(((x - x_mean) / x_std) Omega^T + b): fold the input normalisation into
+        # the frequencies and phases, and amp into the matrices that multiply cos(.)
+        freq_t = feats.scaled_frequencies().detach().to(torch.float64).transpose(-1, -2)
+        x_mean, x_std = model.x_mean.to(torch.float64), model.x_std.to(torch.float64)
+        self.freq_t = (freq_t / x_std[:, None]).to(**kw64)  # (G, in, D)
+        shift = ((x_mean / x_std) @ freq_t).unsqueeze(1)  # (G, 1, D)
+        self.phase = (feats.phase.to(torch.float64).unsqueeze(1) - shift).to(**kw64)
+        self.whiten_t = (amp[:, None, None] * whiten).transpose(-1, -2).contiguous().to(**kw64)
+        w0 = blr.posterior_mean(post).detach()  # (G, D, M)
+        self.w0_amp = (amp[:, None, None] * w0).to(**kw64)
+        self.noise_var = post.noise_var.detach().to(**kw64)  # (G,)
+        self.trace0 = whiten.pow(2).sum((-2, -1)).to(**kw64)  # tr(A_0^-1) = |L_0^-1|_F^2
         self.capacity = int(capacity) if self.track else 0
         H, B = self.capacity, self.batch
-        # U_t^T, t-major: appending u is a contiguous write (a D-major copy for the first
-        # product cost more in its strided writes than it saved, BENCHMARKS.md)
-        self.u_hist_t = torch.zeros(G, B, H, D, **kw)
-        self.v = self.v0.unsqueeze(1).expand(G, B, D, M).clone()  # whitened means
+        self.g_hist = torch.zeros(G, B, H, D, **kw)  # rows g_j, t-major
+        self.dinv2_hist = torch.zeros(G, B, H, **kw64)  # 1 / d_j^2
+        self.zeta_hist = torch.zeros(G, B, H, M, **kw64)  # (y_j - mean_j) / d_j^2
         self.steps = 0
         # embedding statistics (see BeliefEmbedding), registered before the first update
         self.probes: Tensor | None = None  # (G, D, M * K + K) whitened probe directions
@@ -116,26 +141,40 @@ class TrackedPosterior:
         self.embed_dim = 0
 
     # ------------------------------------------------------------------ per step
-    def features(self, x: Tensor) -> Tensor:
-        """Whitened features of raw inputs: ``x (B, in_dim) -> psi (G, B, D)``."""
-        xn = (x - self.x_mean) / self.x_std
-        phi = self.amp * torch.cos(xn @ self.freq_t + self.phase)
-        return phi @ self.whiten_t  # psi = L_0^-1 phi
+    def features(self, x: Tensor) -> Features:
+        """Whitened features and fitted-posterior mean at raw inputs ``x (B, in_dim)``."""
+        x = x.to(torch.float64)
+        cos = torch.baddbmm(self.phase, x.expand(self.num_groups, *x.shape), self.freq_t).cos_()
+        return Features(cos @ self.whiten_t, cos @ self.w0_amp)
 
-    def predict(self, psi: Tensor) -> Prediction:
-        """Predictive at whitened features ``psi (G, B, D)`` under each particle's posterior
-        (thesis 3.1: mean ``phi^T w_t``, variance ``noise_var (1 + phi^T A_t^-1 phi)``)."""
-        g = psi
+    def predict(self, feats: Features) -> Prediction:
+        """Predictive at ``feats`` under each particle's posterior (thesis 3.1: mean
+        ``phi^T w_t``, variance ``noise_var (1 + phi^T A_t^-1 phi)``)."""
+        psi, mean = feats
         t = self.steps
-        if t > 0:
-            # c = U^T psi and U c as row-vector x matrix products against the one t-major
-            # history: (1 x D)(D x t) through a transposed view, then (1 x t)(t x D)
-            hist = self.u_hist_t[..., :t, :]  # (G, B, t, D)
-            coef = psi.unsqueeze(-2) @ hist.mT  # (G, B, 1, t)
-            g = psi - (coef @ hist).squeeze(-2)  # (I - U U^T) psi
-        quad = (g * psi).sum(-1).clamp_min(0.0)
-        mean = (psi.unsqueeze(-1) * self.v).sum(-2)  # (G, B, M)
-        return Prediction(mean, quad, psi, g)
+        quad = torch.linalg.vector_norm(psi, dim=-1, dtype=torch.float64).square()
+        if t == 0:  # also tracking off: the fitted posterior for every particle
+            return Prediction(mean, quad, psi.to(self.dtype))
+        G, B, D = self.num_groups, self.batch, self.num_features
+        hist = self.g_hist[:, :, :t]  # (G, B, t, D)
+        psi = psi.to(self.dtype)
+        # k = G_t psi as (1 x D)(D x t) per particle, through a transposed view
+        k = (psi.unsqueeze(-2) @ hist.mT).squeeze(-2).to(torch.float64)  # (G, B, t)
+        a = k * self.dinv2_hist[..., :t]  # c_j^2 = k_j a_j, with c_j = k_j / d_j
+        quad = (quad - (k * a).sum(-1)).clamp_min(0.0)
+        zeta = self.zeta_hist[..., :t, :]
+        if self.num_targets == 1:  # a (B, t) dot product, not a batch of 1 x 1 products
+            mean = mean + (k * zeta[..., 0]).sum(-1, keepdim=True)
+        else:
+            mean = mean + (k.unsqueeze(-2) @ zeta).squeeze(-2)
+        # g = psi - sum_j c_j u_j = psi - G_t^T a: one (1 x t)(t x D) product per particle
+        g = torch.baddbmm(
+            psi.reshape(G * B, 1, D),
+            a.to(self.dtype).reshape(G * B, 1, t),
+            hist.reshape(G * B, t, D),
+            alpha=-1.0,
+        )
+        return Prediction(mean, quad, g.view(G, B, D))
 
     def sample(self, pred: Prediction, eps: Tensor) -> Tensor:
         """``y = mean + sqrt(noise_var (1 + quad)) eps``: ``(G, B, M)`` normalised targets."""
@@ -144,23 +183,25 @@ class TrackedPosterior:
 
     def observe(self, pred: Prediction, y: Tensor) -> None:
         """BayesUpdate (thesis eq. 3.3) of every particle with its observation ``y (G, B, M)``
-        at the features of ``pred``: a rank-one update, ``u = (I - U U^T) psi / d``."""
+        at the features of ``pred``: a rank-one update, the new row ``g = (I - U^T U) psi``."""
         if not self.track:
             return
         t = self.steps
         if t >= self.capacity:
             raise RuntimeError(f"TrackedPosterior capacity {self.capacity} exceeded")
-        d = torch.sqrt(1.0 + pred.quad).unsqueeze(-1)  # (G, B, 1)
-        u = pred.coef / d
-        beta = (y - pred.mean) / d  # (G, B, M)
-        self.u_hist_t[..., t, :] = u
-        self.v += u.unsqueeze(-1) * beta.unsqueeze(-2)
+        self.g_hist[:, :, t] = pred.g
+        dinv2 = 1.0 / (1.0 + pred.quad)  # 1 / d^2, (G, B)
+        resid = y - pred.mean  # (G, B, M)
+        self.dinv2_hist[..., t] = dinv2
+        zeta = resid * dinv2.unsqueeze(-1)
+        self.zeta_hist[..., t, :] = zeta
         if self.probes is not None:
-            pu = u @ self.probes  # (G, B, M * K + K)
+            pg = (pred.g @ self.probes).to(torch.float64)  # probes^T g = d probes^T u
             K, M = self.embed_dim, self.num_targets
-            mean_pu = pu[..., : M * K].reshape(*pu.shape[:-1], M, K)
-            self.mean_acc = self.mean_acc + (beta.unsqueeze(-1) * mean_pu).sum(-2)
-            self.cov_acc = self.cov_acc + pu[..., M * K :].pow(2)
+            mean_pg = pg[..., : M * K].reshape(*pg.shape[:-1], M, K)
+            # beta probes^T u = (resid / d)(probes^T g / d) = zeta probes^T g
+            self.mean_acc += (zeta.unsqueeze(-1) * mean_pg).sum(-2)
+            self.cov_acc += pg[..., M * K :].square() * dinv2.unsqueeze(-1)
         self.steps = t + 1
 
     # ------------------------------------------------------------------ embedding statistics
@@ -173,13 +214,14 @@ class TrackedPosterior:
         if self.probes is None:
             if self.steps > 0:
                 raise RuntimeError("call embedding_statistics once before the first update")
-            kw = {"dtype": self.dtype, "device": self.device}
-            pw = mean_proj.to(**kw).reshape(G, D, M * K)
+            kw64 = {"dtype": torch.float64, "device": self.device}
+            pw = mean_proj.to(**kw64).reshape(G, D, M * K)
             # p^T (w_t - w_0) = (L_0^-1 p)^T (v_t - v_0), and
             # r^T (A_0^-1 - A_t^-1) r = sum_j ((L_0^-1 r)^T u_j)^2
-            self.probes = self.whiten @ torch.cat([pw, cov_dirs.to(**kw)], -1)
-            self.mean_acc = torch.zeros(G, self.batch, K, **kw)
-            self.cov_acc = torch.zeros(G, self.batch, K, **kw)
+            probes = self.whiten.to(**kw64) @ torch.cat([pw, cov_dirs.to(**kw64)], -1)
+            self.probes = probes.to(self.dtype)
+            self.mean_acc = torch.zeros(G, self.batch, K, **kw64)
+            self.cov_acc = torch.zeros(G, self.batch, K, **kw64)
             self.embed_dim = K
         cov = (self.cov_acc / self.trace0[:, None, None]).permute(1, 0, 2).reshape(self.batch, -1)
         return self.mean_acc.sum(0), cov

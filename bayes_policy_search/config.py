@@ -46,6 +46,13 @@ class BPSConfig:
     """P, Monte Carlo particles per candidate"""
     gamma: float = 0.995
     """discount of the imagined return"""
+    visited_starts: float = 0.0
+    """fraction of the P start states of the imagined rollouts drawn from the states of the real
+    episodes so far instead of the reset distribution. Algorithm 2 (line 2) draws them all from
+    the reset distribution; eq. 3.2 writes the objective as V(s_t, x_t) from any state s_t of an
+    episode. With H = 35 on a 200-step Pendulum episode, reset starts optimise only the first 35
+    steps, and a policy can fail after them from starts where the model predicts that failure
+    (results/diagnose_pendulum_seed1.md); visited starts put those later states in the fitness"""
     features: int = 50
     """D, random features per dynamics output"""
     shared_covariance: bool = False
@@ -81,9 +88,11 @@ class BPSConfig:
     """tanh hidden layer sizes of the policy"""
     cmaes: CMAESConfig = field(default_factory=CMAESConfig)
     """CMA-ES settings (sigma0, popsize, generations per epoch, report)"""
-    rollout_dtype: str = "float64"
-    """float32 or float64 for imagined rollouts (fits are always float64). float32 is faster but
-    breaks down on badly conditioned fitted posteriors (NaN fitness, then a FloatingPointError)"""
+    rollout_dtype: str = "float32"
+    """dtype of the whitened features and belief histories in imagined rollouts (the
+    memory-bound part); states, means, variances and returns are float64 either way, and fits
+    are always float64. float32 is about 1.5-2x faster; fitness differs from float64 by ~1e-4
+    relative (BENCHMARKS.md)"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
@@ -110,6 +119,8 @@ class BPSConfig:
             )
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, received {self.max_episode_steps}")
+        if not 0.0 <= self.visited_starts <= 1.0:
+            raise ValueError(f"visited_starts must be in [0, 1], received {self.visited_starts}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], received {self.gamma}")
         if self.reward not in ("learned", "known"):

@@ -61,6 +61,9 @@ class RolloutEngine:
         embedding: the belief embedding fed to the policy, or None for a state-only policy.
         state_low, state_high: optional bounds; imagined states are clipped to them (the env's
             observation bounds, where finite).
+        dtype: of the whitened features and belief histories (see
+            :class:`~bayes_policy_search.belief.TrackedPosterior`); float32 is about twice as
+            fast. States, means, variances and returns are float64 either way.
     """
 
     def __init__(
@@ -108,10 +111,10 @@ class RolloutEngine:
         self.dtype, self.device = dtype, torch.device(device)
         self.state_dim = dynamics.out_dim
         self.action_dim = dynamics.in_dim - dynamics.out_dim
-        kw = {"dtype": dtype, "device": self.device}
+        kw = {"dtype": torch.float64, "device": self.device}
         self.state_low = None if state_low is None else torch.as_tensor(state_low).to(**kw)
         self.state_high = None if state_high is None else torch.as_tensor(state_high).to(**kw)
-        self.discounts = self.gamma ** torch.arange(self.horizon, **kw)
+        self.discounts = [self.gamma**t for t in range(self.horizon)]
 
     # ------------------------------------------------------------------ noise
     def draw_noise(self, num_particles: int, generator: torch.Generator) -> RolloutNoise:
@@ -157,20 +160,22 @@ class RolloutEngine:
                 f"this rollout has H={H}, P={P}"
             )
         B = C * P
-        kw = {"dtype": self.dtype, "device": self.device}
+        kw = {"dtype": torch.float64, "device": self.device}  # states, means, rewards
         pdtype = self.policy.get_flat().dtype
         thetas = thetas.to(dtype=pdtype, device=self.device)
         cap = H if self.track_belief else 0
-        dyn = TrackedPosterior(self.dynamics, B, capacity=cap, track=self.track_belief, **kw)
+        hist = {"dtype": self.dtype, "device": self.device}
+        dyn = TrackedPosterior(self.dynamics, B, capacity=cap, track=self.track_belief, **hist)
         beliefs = [dyn]
         rew = None
         if self.reward_model is not None:
             rew = TrackedPosterior(
-                self.reward_model, B, capacity=cap, track=self.track_belief, **kw
+                self.reward_model, B, capacity=cap, track=self.track_belief, **hist
             )
             beliefs.append(rew)
-        dyn_eps = noise.dynamics.to(**kw)
-        rew_eps = None if noise.reward is None else noise.reward.to(**kw)
+        dyn_eps = _expand_noise(noise.dynamics.to(**kw), C)  # (H, G, B, M), shared over C
+        rew_eps = None if noise.reward is None else _expand_noise(noise.reward.to(**kw), C)
+        low, high = self.state_low, self.state_high
 
         s = start_states.to(**kw).unsqueeze(0).expand(C, P, self.state_dim).reshape(B, -1)
         total = torch.zeros(B, **kw)
@@ -182,28 +187,25 @@ class RolloutEngine:
             if self.embedding is not None:
                 e = self.embedding(beliefs).reshape(C, P, -1).to(pdtype)
             a = self.policy.population_forward(thetas, s.reshape(C, P, -1).to(pdtype), e)
-            a = a.reshape(B, -1).to(self.dtype)
+            a = a.reshape(B, -1).to(torch.float64)
             x = torch.cat([s, a], dim=-1)
             # dynamics: predict, sample s' from the predictive, BayesUpdate (thesis eq. 3.3)
             pred = dyn.predict(dyn.features(x))
-            y = dyn.sample(pred, _expand_noise(dyn_eps[t], C))
+            y = dyn.sample(pred, dyn_eps[t])
             dyn.observe(pred, y)
             s_next = self.dynamics.outputs(x, self.dynamics.ungrouped(y))
-            if self.state_low is not None:
-                s_next = torch.maximum(torch.minimum(s_next, self.state_high), self.state_low)
+            if low is not None:
+                s_next = torch.clamp(s_next, low, high)
             # reward
             if rew is not None:
                 xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
                 pred_r = rew.predict(rew.features(xr))
-                if self.sample_reward:
-                    y_r = rew.sample(pred_r, _expand_noise(rew_eps[t], C))
-                else:
-                    y_r = pred_r.mean
+                y_r = rew.sample(pred_r, rew_eps[t]) if self.sample_reward else pred_r.mean
                 rew.observe(pred_r, y_r)
                 r = self.reward_model.outputs(xr, self.reward_model.ungrouped(y_r)).squeeze(-1)
             else:
                 r = self.reward_fn(s, a, s_next)
-            total = total + self.discounts[t] * r
+            total += self.discounts[t] * r
             if record:
                 states.append(s_next.reshape(C, P, -1))
                 actions.append(a.reshape(C, P, -1))
@@ -219,6 +221,6 @@ class RolloutEngine:
 
 
 def _expand_noise(eps: Tensor, C: int) -> Tensor:
-    """``(G, P, M) -> (G, C * P, M)``: the same draws for every candidate."""
-    G, P, M = eps.shape
-    return eps.unsqueeze(1).expand(G, C, P, M).reshape(G, C * P, M)
+    """``(H, G, P, M) -> (H, G, C * P, M)``: the same draws for every candidate."""
+    H, G, P, M = eps.shape
+    return eps.unsqueeze(2).expand(H, G, C, P, M).reshape(H, G, C * P, M)

@@ -28,10 +28,13 @@ def run_seed(job: tuple[str, int, int, dict]) -> dict:
 
     torch.set_num_threads(1)
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search.config import thesis_config
+    from bayes_policy_search.config import CMAESConfig, thesis_config
 
     t0 = time.perf_counter()
-    config = thesis_config(env_id, episodes=episodes, **overrides)
+    kwargs = dict(overrides)
+    if isinstance(kwargs.get("cmaes"), dict):  # --set 'cmaes={"generations": 150}'
+        kwargs["cmaes"] = CMAESConfig(**kwargs["cmaes"])
+    config = thesis_config(env_id, episodes=episodes, **kwargs)
     agent = BayesPolicySearchAgent(env_id, config, seed=seed).learn()
     keys = ("return", "eval/mean_return", "rollout/imagined_return_H", "rollout/real_return_H")
     return {

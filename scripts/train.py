@@ -64,7 +64,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--no-belief-input", action="store_true", help="policy sees the state only")
     p.add_argument("--reward", choices=["learned", "known"], help="reward model (default learned)")
-    p.add_argument("--rollout-dtype", choices=["float32", "float64"])
+    p.add_argument(
+        "--rollout-dtype",
+        choices=["float32", "float64"],
+        help="dtype of the belief histories in imagined rollouts (default float32)",
+    )
+    p.add_argument(
+        "--visited-starts",
+        type=float,
+        help="fraction of imagined start states drawn from visited real states (default 0)",
+    )
     p.add_argument("--eval-episodes", type=int, help="evaluation episodes after each episode")
     p.add_argument("--quiet", action="store_true", help="no console progress")
     p.add_argument(
@@ -85,6 +94,7 @@ def build_config(args: argparse.Namespace):
         "reward_features": args.reward_features,
         "reward": args.reward,
         "rollout_dtype": args.rollout_dtype,
+        "visited_starts": args.visited_starts,
         "eval_episodes": args.eval_episodes,
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}

@@ -138,7 +138,8 @@ def test_one_tracked_step_equals_refit_with_the_hypothetical_point():
     y = tp.sample(pred, torch.randn(pred.mean.shape, generator=g, dtype=f64))
     tp.observe(pred, y)
     x2 = torch.randn(4, S + A, generator=g, dtype=f64)
-    m2, q2, _, _ = tp.predict(tp.features(x2))
+    pred2 = tp.predict(tp.features(x2))
+    m2, q2 = pred2.mean, pred2.quad
     for b in range(4):
         refit = blr.update(dyn.posterior, dyn.phi(dyn.normalize_inputs(x[b])), y[:, b])
         phi2 = dyn.phi(dyn.normalize_inputs(x2[b])).unsqueeze(-2)
@@ -242,3 +243,34 @@ def test_float64_engine_finite_on_ill_conditioned_posterior():
     th = torch.randn(8, policy.num_params, generator=g, dtype=f64)
     res = eng.evaluate(th, torch.rand(10, S, generator=g, dtype=f64) * 4 - 2, eng.draw_noise(10, g))
     assert torch.isfinite(res.returns).all()
+
+
+@pytest.mark.parametrize("ill_conditioned", [False, True])
+def test_float32_history_matches_float64_engine(ill_conditioned):
+    # float32 only stores the whitened features and histories; means stay float64
+    g = torch.Generator().manual_seed(0)
+    if ill_conditioned:
+        x = torch.rand(200, S + A, generator=g, dtype=f64) * 2 - 1
+        dyn = BLRRegressor(S + A, S, 30, delta=True, noise_std_floor=1e-4, noise_std=1e-3)
+        dyn.fit(x, x[:, :S] + 0.05 * torch.sin(3 * x[:, 1:3]), iterations=30)
+        rew = BLRRegressor(S + A, 1, 20, noise_std_floor=1e-4, noise_std=1e-3)
+        rew.fit(x, -(x[:, :1] ** 2), iterations=30)
+    else:
+        dyn, rew = _fitted_models()
+    policy = _policy(3)
+    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(0))
+    th = torch.randn(6, policy.num_params, generator=g, dtype=f64)
+    s0 = torch.rand(7, S, generator=g, dtype=f64) * 2 - 1
+    out = {}
+    for dtype in (torch.float32, f64):
+        eng = RolloutEngine(
+            dyn, policy, horizon=25, gamma=0.99, reward_model=rew, embedding=emb, dtype=dtype
+        )
+        out[dtype] = eng.evaluate(th, s0, eng.draw_noise(7, torch.Generator().manual_seed(1)))
+    assert torch.isfinite(out[torch.float32].particle_returns).all()
+    # far below the Monte Carlo error of the fitness itself (its standard error over particles)
+    ref = out[f64]
+    std_err = ref.particle_returns.std(-1) / ref.particle_returns.shape[-1] ** 0.5
+    diff = (out[torch.float32].returns - ref.returns).abs()
+    assert (diff <= 0.01 * std_err).all(), (diff / std_err).max()
+    assert not torch.equal(out[torch.float32].returns, out[f64].returns)  # really float32
