@@ -131,7 +131,7 @@ class TrackedPosterior:
         self.capacity = int(capacity) if self.track else 0
         H, B = self.capacity, self.batch
         self.g_hist = torch.zeros(G, B, H, D, **kw)  # rows g_j, t-major
-        self.dinv2_hist = torch.zeros(G, B, H, **kw64)  # 1 / d_j^2
+        self.dinv2_hist = torch.zeros(G, B, H, **kw)  # 1 / d_j^2
         self.zeta_hist = torch.zeros(G, B, H, M, **kw64)  # (y_j - mean_j) / d_j^2
         self.steps = 0
         # embedding statistics (see BeliefEmbedding), registered before the first update
@@ -156,24 +156,19 @@ class TrackedPosterior:
         if t == 0:  # also tracking off: the fitted posterior for every particle
             return Prediction(mean, quad, psi.to(self.dtype))
         G, B, D = self.num_groups, self.batch, self.num_features
-        hist = self.g_hist[:, :, :t]  # (G, B, t, D)
-        psi = psi.to(self.dtype)
+        hist = self.g_hist[:, :, :t].reshape(G * B, t, D)  # a view: (G, B) rows merge
+        psi = psi.to(self.dtype).view(G * B, 1, D)
         # k = G_t psi as (1 x D)(D x t) per particle, through a transposed view
-        k = (psi.unsqueeze(-2) @ hist.mT).squeeze(-2).to(torch.float64)  # (G, B, t)
-        a = k * self.dinv2_hist[..., :t]  # c_j^2 = k_j a_j, with c_j = k_j / d_j
-        quad = (quad - (k * a).sum(-1)).clamp_min(0.0)
-        zeta = self.zeta_hist[..., :t, :]
+        k = torch.bmm(psi, hist.mT)  # (G B, 1, t)
+        a = k * self.dinv2_hist[..., :t].reshape(G * B, 1, t)  # c_j^2 = k_j a_j, c_j = k_j / d_j
+        quad = (quad - (k * a).sum((-2, -1), dtype=torch.float64).view(G, B)).clamp_min_(0.0)
+        zeta = self.zeta_hist[..., :t, :].reshape(G * B, t, -1)
         if self.num_targets == 1:  # a (B, t) dot product, not a batch of 1 x 1 products
-            mean = mean + (k * zeta[..., 0]).sum(-1, keepdim=True)
+            mean = mean + (k.mT * zeta).sum(-2).view(G, B, 1)
         else:
-            mean = mean + (k.unsqueeze(-2) @ zeta).squeeze(-2)
+            mean = mean + torch.bmm(k.to(torch.float64), zeta).view(G, B, -1)
         # g = psi - sum_j c_j u_j = psi - G_t^T a: one (1 x t)(t x D) product per particle
-        g = torch.baddbmm(
-            psi.reshape(G * B, 1, D),
-            a.to(self.dtype).reshape(G * B, 1, t),
-            hist.reshape(G * B, t, D),
-            alpha=-1.0,
-        )
+        g = torch.baddbmm(psi, a, hist, alpha=-1.0)
         return Prediction(mean, quad, g.view(G, B, D))
 
     def sample(self, pred: Prediction, eps: Tensor) -> Tensor:

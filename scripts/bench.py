@@ -159,39 +159,82 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
     return total / s0.shape[0]
 
 
+def history_bytes(agent, C: int, P: int, H: int, itemsize: int) -> int:
+    """Bytes the belief histories stream per generation: step t reads the t rows of every
+    tracked model twice (``k = G_t psi``, then ``G_t^T a``), ``B sum_t t sum_models G D``."""
+    models = [agent.dynamics] + ([agent.reward_model] if agent.reward_model is not None else [])
+    width = sum(m.num_groups * m.num_features for m in models)
+    return 2 * C * P * width * itemsize * (H * (H - 1) // 2)
+
+
+def stream_bandwidth(nbytes: int, dtype: torch.dtype, repeats: int) -> float:
+    """GB/s of a plain read (``sum``) of a buffer of ``nbytes``: the ceiling for the history
+    products on this machine, measured in the same run."""
+    x = torch.ones(max(1, nbytes // torch.tensor([], dtype=dtype).element_size()), dtype=dtype)
+    return nbytes / median_time(lambda: x.sum(), repeats) / 1e9
+
+
 def bench_generation(args: argparse.Namespace) -> None:
     from agents.bps import BayesPolicySearchAgent
     from bayes_policy_search.config import thesis_config
 
     print(
-        "| env | C x P x H | tracking | engine ms / generation | reference ms / generation "
-        "(from candidates timed) | ratio | max fitness diff |"
+        "| env | C x P x H | tracking | rollout dtype | engine ms / generation | reference ms / "
+        "generation (from candidates timed) | ratio | max fitness diff to reference |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
+    floors = []
     for env_id in args.envs:
         for tracking in (True, False):
             cfg = thesis_config(env_id, episodes=1, eval_episodes=0, belief_tracking=tracking)
             agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
             agent.fit_models()
-            eng = agent.rollout_engine()
             gen = torch.Generator().manual_seed(1)
-            C, P = cfg.cmaes.popsize, cfg.particles
+            C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
             thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
             s0 = agent.sample_start_states(P)
-            noise = eng.draw_noise(P, gen)
-            ms = 1e3 * median_time(
-                lambda eng=eng, th=thetas, s0=s0, nz=noise: eng.evaluate(th, s0, nz), args.repeats
-            )
-            fit = eng.evaluate(thetas, s0, noise).returns
+            engines = {}
+            for name in ("float64", "float32"):
+                eng = agent.rollout_engine()
+                eng.dtype = getattr(torch, name)
+                engines[name] = eng
+            noise = engines["float64"].draw_noise(P, gen)
+            # interleave the dtypes so that machine noise hits both alike
+            times: dict[str, list[float]] = {k: [] for k in engines}
+            for e in engines.values():
+                e.evaluate(thetas, s0, noise)
+            for _ in range(args.repeats):
+                for k, e in engines.items():
+                    t0 = time.perf_counter()
+                    e.evaluate(thetas, s0, noise)
+                    times[k].append(time.perf_counter() - t0)
             n_ref = min(args.reference_candidates, C)
             t0 = time.perf_counter()
             ref = [reference_fitness(agent, thetas[c], s0, noise) for c in range(n_ref)]
             ref_ms = 1e3 * (time.perf_counter() - t0) / n_ref * C
-            diff = max(abs(float(fit[c]) - ref[c]) for c in range(n_ref))
-            print(
-                f"| {env_id} | {C} x {P} x {cfg.horizon} | {'on' if tracking else 'off'} | "
-                f"{ms:.1f} | {ref_ms:.0f} ({n_ref}) | {ref_ms / ms:.0f}x | {diff:.2e} |"
-            )
+            for k, e in engines.items():
+                fit = e.evaluate(thetas, s0, noise).returns
+                ms = 1e3 * statistics.median(times[k])
+                diff = max(abs(float(fit[c]) - ref[c]) for c in range(n_ref))
+                print(
+                    f"| {env_id} | {C} x {P} x {H} | {'on' if tracking else 'off'} | {k} | "
+                    f"{ms:.1f} | {ref_ms:.0f} ({n_ref}) | {ref_ms / ms:.0f}x | {diff:.2e} |"
+                )
+            if tracking:
+                for k in engines:
+                    itemsize = torch.tensor([], dtype=getattr(torch, k)).element_size()
+                    nbytes = history_bytes(agent, C, P, H, itemsize)
+                    gbs = stream_bandwidth(nbytes // (2 * H), getattr(torch, k), 5 * args.repeats)
+                    floors.append((env_id, k, nbytes, gbs))
+    print(
+        "\nHistory traffic (tracking on) against the read bandwidth measured in the same run: "
+        "the time no implementation of exact per-particle tracking in this layout can beat."
+    )
+    print("| env | history dtype | MB streamed / generation | read GB/s | floor ms |")
+    print("|---|---|---|---|---|")
+    for env_id, k, nbytes, gbs in floors:
+        floor_ms = 1e3 * nbytes / gbs / 1e9
+        print(f"| {env_id} | {k} | {nbytes / 1e6:.0f} | {gbs:.1f} | {floor_ms:.1f} |")
 
 
 def bench_scaling(args: argparse.Namespace) -> None:
@@ -296,8 +339,8 @@ def bench_breakdown(args: argparse.Namespace) -> None:
         setattr(owner, name, timed)
 
     wrap(belief.TrackedPosterior, "predict", "TrackedPosterior.predict (history products)")
-    wrap(belief.TrackedPosterior, "observe", "TrackedPosterior.observe (updates, probes)")
-    wrap(belief.TrackedPosterior, "features", "TrackedPosterior.features (cos, whitening GEMM)")
+    wrap(belief.TrackedPosterior, "observe", "TrackedPosterior.observe (history row, probes)")
+    wrap(belief.TrackedPosterior, "features", "TrackedPosterior.features (cos, whitening, mean)")
     wrap(type(agent.policy), "population_forward", "policy population forward")
     wrap(belief.BeliefEmbedding, "__call__", "belief embedding")
     for _ in range(2):
