@@ -352,8 +352,10 @@ class BayesPolicySearchAgent:
     def sample_start_states(self, num: int) -> Tensor:
         """``(num, S)`` start states of imagined rollouts: draws of the initial state
         distribution (Algorithm 2, line 2), of which a fraction ``config.visited_starts`` are
-        replaced by states of the real episodes so far (uniformly over all steps)."""
-        n_visited = round(num * self.config.visited_starts) if self.data["obs"] else 0
+        replaced by states visited in the real episodes the policy has run so far (uniformly
+        over their steps; the random episodes do not count, so the first epoch is Algorithm 2's)."""
+        policy_obs = self.data["obs"][self.config.random_episodes :]
+        n_visited = round(num * self.config.visited_starts) if policy_obs else 0
         n_init = num - n_visited
         parts = []
         if n_init > 0:
@@ -364,7 +366,7 @@ class BayesPolicySearchAgent:
                 idx = torch.randint(len(init), (n_init,), generator=self.rollout_generator)
                 parts.append(init[idx].to(torch.float64))
         if n_visited > 0:
-            visited = torch.as_tensor(np.concatenate(self.data["obs"], 0))
+            visited = torch.as_tensor(np.concatenate(policy_obs, 0))
             idx = torch.randint(len(visited), (n_visited,), generator=self.rollout_generator)
             parts.append(visited[idx].to(torch.float64))
         return torch.cat(parts, 0)

@@ -47,8 +47,9 @@ class BPSConfig:
     gamma: float = 0.995
     """discount of the imagined return"""
     visited_starts: float = 0.0
-    """fraction of the P start states of the imagined rollouts drawn from the states of the real
-    episodes so far instead of the reset distribution. Algorithm 2 (line 2) draws them all from
+    """fraction of the P start states of the imagined rollouts drawn from the states visited by
+    the policy's real episodes so far (random episodes excluded) instead of the reset
+    distribution. Algorithm 2 (line 2) draws them all from
     the reset distribution; eq. 3.2 writes the objective as V(s_t, x_t) from any state s_t of an
     episode. With H = 35 on a 200-step Pendulum episode, reset starts optimise only the first 35
     steps, and a policy can fail after them from starts where the model predicts that failure

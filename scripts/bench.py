@@ -2,6 +2,9 @@
 
     python scripts/bench.py blr --threads 1          # fit, rank-one update vs refactorisation
     python scripts/bench.py generation --threads 1   # ms per CMA-ES generation vs a reference
+    python scripts/bench.py memory                   # peak memory of one generation
+    python scripts/bench.py scaling --threads 1      # time vs C x P, H, D; docs/scaling.png
+    python scripts/bench.py breakdown --threads 1    # where a generation spends its time
 
 ``generation`` times the fitness of one CMA-ES population on models fitted to one random
 episode of the env, with belief tracking on and off, beside a reference that does what the
@@ -237,6 +240,67 @@ def bench_generation(args: argparse.Namespace) -> None:
         print(f"| {env_id} | {k} | {nbytes / 1e6:.0f} | {gbs:.1f} | {floor_ms:.1f} |")
 
 
+def _peak_rss_of_one_generation(env_id: str, dtype: str, tracking: bool) -> tuple[float, float]:
+    """In this (fresh) process: (peak RSS growth in MB over one generation, belief-state MB)."""
+    import resource
+
+    from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search.config import thesis_config
+
+    cfg = thesis_config(
+        env_id, episodes=1, eval_episodes=0, belief_tracking=tracking, rollout_dtype=dtype
+    )
+    agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
+    agent.fit_models()
+    eng = agent.rollout_engine()
+    gen = torch.Generator().manual_seed(1)
+    C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
+    th = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
+    s0 = agent.sample_start_states(P)
+    nz = eng.draw_noise(P, gen)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    eng.evaluate(th, s0, nz)
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    models = [agent.dynamics] + ([agent.reward_model] if agent.reward_model is not None else [])
+    width = sum(m.num_groups * m.num_features for m in models)
+    itemsize = torch.tensor([], dtype=getattr(torch, dtype)).element_size()
+    state = C * P * H * width * itemsize if tracking else 0
+    return (after - before) / 1024, state / 1e6
+
+
+def bench_memory(args: argparse.Namespace) -> None:
+    """Peak memory of one generation, each measured in a fresh process (peak RSS growth)."""
+    import subprocess
+
+    print(
+        "| env | C x P x H | tracking | rollout dtype | peak RSS growth MB | belief history MB "
+        "(C P H sum G D x itemsize) |"
+    )
+    print("|---|---|---|---|---|---|")
+    from bayes_policy_search.config import thesis_config
+
+    for env_id in args.envs:
+        cfg = thesis_config(env_id)
+        shape = f"{cfg.cmaes.popsize} x {cfg.particles} x {cfg.horizon}"
+        for tracking in (True, False):
+            for dtype in ("float64", "float32"):
+                code = (
+                    "import sys, torch; torch.set_num_threads(1); "
+                    f"sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r}); "
+                    f"sys.path.insert(0, {str(Path(__file__).resolve().parent)!r}); "
+                    "import bench; "
+                    f"print(*bench._peak_rss_of_one_generation({env_id!r}, {dtype!r}, {tracking}))"
+                )
+                out = subprocess.run(
+                    [sys.executable, "-c", code], capture_output=True, text=True, check=True
+                ).stdout.split()
+                peak, state = float(out[-2]), float(out[-1])
+                print(
+                    f"| {env_id} | {shape} | {'on' if tracking else 'off'} | {dtype} | "
+                    f"{peak:.0f} | {state:.0f} |"
+                )
+
+
 def bench_scaling(args: argparse.Namespace) -> None:
     """Time per generation (tracking on) as C x P, H and D grow, one axis at a time around the
     Pendulum thesis config; fits the log-log slope of each axis; writes docs/scaling.png."""
@@ -359,7 +423,7 @@ def bench_breakdown(args: argparse.Namespace) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("what", choices=["blr", "generation", "scaling", "breakdown"])
+    p.add_argument("what", choices=["blr", "generation", "scaling", "breakdown", "memory"])
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--envs", nargs="+", default=["Pendulum-v1", "MountainCarContinuous-v0"])
@@ -375,6 +439,7 @@ def main() -> int:
         "generation": bench_generation,
         "scaling": bench_scaling,
         "breakdown": bench_breakdown,
+        "memory": bench_memory,
     }[args.what](args)
     return 0
 

@@ -233,19 +233,19 @@ def test_pendulum_reaches_minus_200_within_4_episodes():
     assert max(h["eval/mean_return"] for h in agent.history) >= -200
 
 
-def test_visited_starts_mix_reset_draws_with_states_of_real_episodes():
-    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=1, visited_starts=0.5), seed=0)
-    agent.learn()
-    visited = {tuple(r) for r in np.concatenate(agent.data["obs"], 0).round(12).tolist()}
+def test_visited_starts_mix_reset_draws_with_states_of_policy_episodes():
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=2, visited_starts=0.5), seed=0)
+    agent.learn(1)  # the random episode only: no policy states yet, so Algorithm 2's draws
+    random_states = {tuple(r) for r in agent.data["obs"][0].round(12).tolist()}
+    assert not any(
+        tuple(r) in random_states for r in agent.sample_start_states(40).numpy().round(12).tolist()
+    )
+    agent.learn(2)  # and one policy episode
+    visited = {tuple(r) for r in agent.data["obs"][1].round(12).tolist()}
     s0 = agent.sample_start_states(40)
     from_data = [tuple(r) in visited for r in s0.numpy().round(12).tolist()]
     assert s0.shape == (40, 3) and s0.dtype == torch.float64
-    # the last 20 are visited states; the first 20 are fresh reset draws (continuous, so not in
-    # the 25 visited states)
+    # the last 20 are visited states; the first 20 fresh reset draws (continuous, so never equal)
     assert all(from_data[20:]) and not any(from_data[:20])
-    thesis = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=1), seed=0).learn()
-    assert not any(
-        tuple(r) in visited for r in thesis.sample_start_states(40).numpy().round(12).tolist()
-    )
     with pytest.raises(ValueError, match="visited_starts"):
         tiny(visited_starts=1.5)
