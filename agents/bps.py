@@ -378,11 +378,14 @@ class BayesPolicySearchAgent:
         scalars["time/fit_s"] = time.perf_counter() - t0
 
         engine = self.rollout_engine()
+        reruns = [0]
 
         def fitness(thetas: Tensor) -> Tensor:
             s0 = self.sample_start_states(c.particles)
             noise = engine.draw_noise(c.particles, self.rollout_generator)
-            return engine.evaluate(thetas.to(self.device), s0, noise).returns.to(torch.float64)
+            res = engine.evaluate(thetas.to(self.device), s0, noise)
+            reruns[0] += res.float64_rerun
+            return res.returns.to(torch.float64)
 
         def on_generation(entry: dict[str, Any]) -> None:
             if self.callback is not None:
@@ -400,6 +403,7 @@ class BayesPolicySearchAgent:
                 "cmaes/mean_fitness": last["mean"],
                 "cmaes/sigma": last["sigma"],
                 "cmaes/nonfinite": float(sum(h["n_nonfinite"] for h in result.history)),
+                "cmaes/float64_reruns": float(reruns[0]),
             }
         )
 

@@ -58,6 +58,15 @@ from bayes_policy_search.models.regressor import BLRRegressor
 REFACTORIZE_EVERY = 1000
 """A real-episode belief recomputes its Cholesky factor from its statistics this often."""
 
+FLOAT32_MAX_PRIOR_QUAD = 1e4
+"""Largest ``|psi|^2 = phi^T A_0^-1 phi`` (fitted predictive variance over noise variance) a
+float32 history is trusted with. Its products carry absolute errors of about
+``eps_32 |psi|^2 sqrt(t)`` in ``quad``, so at 1e4 the predictive variance ``noise_var (1 +
+quad)`` is off by well under 1 %. Far outside the data (``|psi|^2`` of 1e6 and more, seen on
+MountainCar, seed 4, epoch 6) the Sherman-Morrison recursion loses orthogonality in float32
+and diverges to inf; :attr:`TrackedPosterior.float32_trusted` turns False and the rollout
+engine reruns that generation in float64."""
+
 
 class Features(NamedTuple):
     """What :meth:`TrackedPosterior.features` computed, for :meth:`TrackedPosterior.predict`."""
@@ -134,6 +143,7 @@ class TrackedPosterior:
         self.dinv2_hist = torch.zeros(G, B, H, **kw)  # 1 / d_j^2
         self.zeta_hist = torch.zeros(G, B, H, M, **kw64)  # (y_j - mean_j) / d_j^2
         self.steps = 0
+        self.max_prior_quad = torch.zeros((), **kw64)  # max |psi|^2 seen, for float32_trusted
         # embedding statistics (see BeliefEmbedding), registered before the first update
         self.probes: Tensor | None = None  # (G, D, M * K + K) whitened probe directions
         self.mean_acc: Tensor | None = None  # (G, B, K): probes^T (v_t - v_0)
@@ -153,6 +163,8 @@ class TrackedPosterior:
         psi, mean = feats
         t = self.steps
         quad = torch.linalg.vector_norm(psi, dim=-1, dtype=torch.float64).square()
+        if self.track and self.dtype != torch.float64:
+            self.max_prior_quad = torch.maximum(self.max_prior_quad, quad.max())
         if t == 0:  # also tracking off: the fitted posterior for every particle
             return Prediction(mean, quad, psi.to(self.dtype))
         G, B, D = self.num_groups, self.batch, self.num_features
@@ -198,6 +210,12 @@ class TrackedPosterior:
             self.mean_acc += (zeta.unsqueeze(-1) * mean_pg).sum(-2)
             self.cov_acc += pg[..., M * K :].square() * dinv2.unsqueeze(-1)
         self.steps = t + 1
+
+    @property
+    def float32_trusted(self) -> bool:
+        """False if a reduced-precision history met a ``|psi|^2`` above
+        :data:`FLOAT32_MAX_PRIOR_QUAD` (always True in float64 or with tracking off)."""
+        return bool(self.max_prior_quad <= FLOAT32_MAX_PRIOR_QUAD)
 
     # ------------------------------------------------------------------ embedding statistics
     def embedding_statistics(self, mean_proj: Tensor, cov_dirs: Tensor) -> tuple[Tensor, Tensor]:

@@ -42,6 +42,7 @@ class RolloutResult:
     states: Tensor | None = None  # (C, P, H + 1, S) when record=True
     actions: Tensor | None = None  # (C, P, H, A)
     rewards: Tensor | None = None  # (C, P, H)
+    float64_rerun: bool = False  # the float32 history was not trusted: computed in float64
 
 
 class RolloutEngine:
@@ -142,7 +143,25 @@ class RolloutEngine:
         *,
         record: bool = False,
     ) -> RolloutResult:
-        """Fitness of C candidates: ``thetas (C, n)``, ``start_states (P, S)``."""
+        """Fitness of C candidates: ``thetas (C, n)``, ``start_states (P, S)``.
+
+        With a float32 history, a generation whose particles went where float32 is not
+        trusted (see :data:`~bayes_policy_search.belief.FLOAT32_MAX_PRIOR_QUAD`), or whose
+        returns are not finite, is computed again in float64 (``result.float64_rerun``)."""
+        result, trusted = self._evaluate(thetas, start_states, noise, record, self.dtype)
+        if self.dtype != torch.float64 and not (trusted and torch.isfinite(result.returns).all()):
+            result, _ = self._evaluate(thetas, start_states, noise, record, torch.float64)
+            result.float64_rerun = True
+        return result
+
+    def _evaluate(
+        self,
+        thetas: Tensor,
+        start_states: Tensor,
+        noise: RolloutNoise,
+        record: bool,
+        dtype: torch.dtype,
+    ) -> tuple[RolloutResult, bool]:
         thetas = torch.as_tensor(thetas)
         if thetas.dim() != 2 or thetas.shape[1] != self.policy.num_params:
             raise ValueError(
@@ -164,7 +183,7 @@ class RolloutEngine:
         pdtype = self.policy.get_flat().dtype
         thetas = thetas.to(dtype=pdtype, device=self.device)
         cap = H if self.track_belief else 0
-        hist = {"dtype": self.dtype, "device": self.device}
+        hist = {"dtype": dtype, "device": self.device}
         dyn = TrackedPosterior(self.dynamics, B, capacity=cap, track=self.track_belief, **hist)
         beliefs = [dyn]
         rew = None
@@ -217,7 +236,7 @@ class RolloutEngine:
             result.states = torch.stack(states, 2)
             result.actions = torch.stack(actions, 2)
             result.rewards = torch.stack(rewards, 2)
-        return result
+        return result, all(b.float32_trusted for b in beliefs)
 
 
 def _expand_noise(eps: Tensor, C: int) -> Tensor:

@@ -36,7 +36,13 @@ def run_seed(job: tuple[str, int, int, dict]) -> dict:
         kwargs["cmaes"] = CMAESConfig(**kwargs["cmaes"])
     config = thesis_config(env_id, episodes=episodes, **kwargs)
     agent = BayesPolicySearchAgent(env_id, config, seed=seed).learn()
-    keys = ("return", "eval/mean_return", "rollout/imagined_return_H", "rollout/real_return_H")
+    keys = (
+        "return",
+        "eval/mean_return",
+        "rollout/imagined_return_H",
+        "rollout/real_return_H",
+        "cmaes/float64_reruns",
+    )
     return {
         "env": env_id,
         "seed": seed,

@@ -233,11 +233,7 @@ def test_tracked_posterior_many_updates_equal_cholesky_updates_and_dense_belief(
 def test_float64_engine_finite_on_ill_conditioned_posterior():
     # deterministic data and a tiny noise floor: the fitted precision is badly conditioned
     g = torch.Generator().manual_seed(0)
-    x = torch.rand(200, S + A, generator=g, dtype=f64) * 2 - 1
-    dyn = BLRRegressor(S + A, S, 30, delta=True, noise_std_floor=1e-4, noise_std=1e-3)
-    dyn.fit(x, x[:, :S] + 0.05 * torch.sin(3 * x[:, 1:3]), iterations=30)
-    rew = BLRRegressor(S + A, 1, 20, noise_std_floor=1e-4, noise_std=1e-3)
-    rew.fit(x, -(x[:, :1] ** 2), iterations=30)
+    dyn, rew = _ill_conditioned_models()
     policy = _policy(0)
     eng = RolloutEngine(dyn, policy, horizon=30, gamma=0.99, reward_model=rew)
     th = torch.randn(8, policy.num_params, generator=g, dtype=f64)
@@ -245,18 +241,22 @@ def test_float64_engine_finite_on_ill_conditioned_posterior():
     assert torch.isfinite(res.returns).all()
 
 
+def _ill_conditioned_models():
+    # deterministic data, tiny noise: fitted variances far from the data are ~1e6 x the noise
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(200, S + A, generator=g, dtype=f64) * 2 - 1
+    dyn = BLRRegressor(S + A, S, 30, delta=True, noise_std_floor=1e-4, noise_std=1e-3)
+    dyn.fit(x, x[:, :S] + 0.05 * torch.sin(3 * x[:, 1:3]), iterations=30)
+    rew = BLRRegressor(S + A, 1, 20, noise_std_floor=1e-4, noise_std=1e-3)
+    rew.fit(x, -(x[:, :1] ** 2), iterations=30)
+    return dyn, rew
+
+
 @pytest.mark.parametrize("ill_conditioned", [False, True])
 def test_float32_history_matches_float64_engine(ill_conditioned):
-    # float32 only stores the whitened features and histories; means stay float64
+    # float32 only stores the whitened histories; features, means and states stay float64
     g = torch.Generator().manual_seed(0)
-    if ill_conditioned:
-        x = torch.rand(200, S + A, generator=g, dtype=f64) * 2 - 1
-        dyn = BLRRegressor(S + A, S, 30, delta=True, noise_std_floor=1e-4, noise_std=1e-3)
-        dyn.fit(x, x[:, :S] + 0.05 * torch.sin(3 * x[:, 1:3]), iterations=30)
-        rew = BLRRegressor(S + A, 1, 20, noise_std_floor=1e-4, noise_std=1e-3)
-        rew.fit(x, -(x[:, :1] ** 2), iterations=30)
-    else:
-        dyn, rew = _fitted_models()
+    dyn, rew = _ill_conditioned_models() if ill_conditioned else _fitted_models()
     policy = _policy(3)
     emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(0))
     th = torch.randn(6, policy.num_params, generator=g, dtype=f64)
@@ -273,4 +273,25 @@ def test_float32_history_matches_float64_engine(ill_conditioned):
     std_err = ref.particle_returns.std(-1) / ref.particle_returns.shape[-1] ** 0.5
     diff = (out[torch.float32].returns - ref.returns).abs()
     assert (diff <= 0.01 * std_err).all(), (diff / std_err).max()
-    assert not torch.equal(out[torch.float32].returns, out[f64].returns)  # really float32
+    if not ill_conditioned:  # here float32 is trusted, so it really ran in float32
+        assert not out[torch.float32].float64_rerun
+        assert not torch.equal(out[torch.float32].returns, out[f64].returns)
+
+
+def test_float32_history_falls_back_to_float64_far_from_the_data():
+    # start states far outside the data, where a float32 Sherman-Morrison history is not
+    # trusted (FLOAT32_MAX_PRIOR_QUAD): the generation is computed again in float64
+    dyn, rew = _ill_conditioned_models()
+    policy = _policy(0)
+    g = torch.Generator().manual_seed(0)
+    th = torch.randn(3, policy.num_params, generator=g, dtype=f64)
+    s0 = 5.0 + torch.rand(4, S, generator=g, dtype=f64)
+    res = {}
+    for dtype in (torch.float32, f64):
+        eng = RolloutEngine(dyn, policy, horizon=6, gamma=0.99, reward_model=rew, dtype=dtype)
+        res[dtype] = eng.evaluate(th, s0, eng.draw_noise(4, torch.Generator().manual_seed(1)))
+        tp = TrackedPosterior(dyn, 4, capacity=1, dtype=dtype)
+        tp.predict(tp.features(torch.cat([s0, torch.zeros(4, A, dtype=f64)], -1)))
+        assert tp.float32_trusted == (dtype == f64)
+    assert res[torch.float32].float64_rerun and not res[f64].float64_rerun
+    torch.testing.assert_close(res[torch.float32].returns, res[f64].returns, rtol=0, atol=0)
