@@ -116,6 +116,7 @@ class RolloutEngine:
         self.state_low = None if state_low is None else torch.as_tensor(state_low).to(**kw)
         self.state_high = None if state_high is None else torch.as_tensor(state_high).to(**kw)
         self.discounts = [self.gamma**t for t in range(self.horizon)]
+        self._float64_fallback = False
 
     # ------------------------------------------------------------------ noise
     def draw_noise(self, num_particles: int, generator: torch.Generator) -> RolloutNoise:
@@ -147,9 +148,16 @@ class RolloutEngine:
 
         With a float32 history, a generation whose particles went where float32 is not
         trusted (see :data:`~bayes_policy_search.belief.FLOAT32_MAX_PRIOR_QUAD`), or whose
-        returns are not finite, is computed again in float64 (``result.float64_rerun``)."""
+        returns are not finite, is computed again in float64 (``result.float64_rerun``), and so
+        is every later generation of this engine: the models that sent particles there are
+        the same for the rest of the epoch."""
+        if self._float64_fallback:
+            result, _ = self._evaluate(thetas, start_states, noise, record, torch.float64)
+            result.float64_rerun = True
+            return result
         result, trusted = self._evaluate(thetas, start_states, noise, record, self.dtype)
         if self.dtype != torch.float64 and not (trusted and torch.isfinite(result.returns).all()):
+            self._float64_fallback = True
             result, _ = self._evaluate(thetas, start_states, noise, record, torch.float64)
             result.float64_rerun = True
         return result

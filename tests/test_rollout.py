@@ -286,12 +286,21 @@ def test_float32_history_falls_back_to_float64_far_from_the_data():
     g = torch.Generator().manual_seed(0)
     th = torch.randn(3, policy.num_params, generator=g, dtype=f64)
     s0 = 5.0 + torch.rand(4, S, generator=g, dtype=f64)
-    res = {}
-    for dtype in (torch.float32, f64):
+    res, f32 = {}, torch.float32
+    for dtype in (f32, f64):
         eng = RolloutEngine(dyn, policy, horizon=6, gamma=0.99, reward_model=rew, dtype=dtype)
         res[dtype] = eng.evaluate(th, s0, eng.draw_noise(4, torch.Generator().manual_seed(1)))
+        if dtype == torch.float32:
+            eng32 = eng
         tp = TrackedPosterior(dyn, 4, capacity=1, dtype=dtype)
         tp.predict(tp.features(torch.cat([s0, torch.zeros(4, A, dtype=f64)], -1)))
         assert tp.float32_trusted == (dtype == f64)
     assert res[torch.float32].float64_rerun and not res[f64].float64_rerun
     torch.testing.assert_close(res[torch.float32].returns, res[f64].returns, rtol=0, atol=0)
+    # from then on this engine computes in float64 straight away, even near the data, where
+    # a fresh float32 engine is trusted
+    fresh = RolloutEngine(dyn, policy, horizon=6, gamma=0.99, reward_model=rew, dtype=f32)
+    zero = torch.zeros_like(th)  # a = 0 at every step: the particles stay in the data
+    for eng, rerun in ((eng32, True), (fresh, False)):
+        near = eng.evaluate(zero, s0 - 5.5, eng.draw_noise(4, torch.Generator().manual_seed(2)))
+        assert near.float64_rerun == rerun
