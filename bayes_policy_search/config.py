@@ -89,11 +89,12 @@ class BPSConfig:
     """tanh hidden layer sizes of the policy"""
     cmaes: CMAESConfig = field(default_factory=CMAESConfig)
     """CMA-ES settings (sigma0, popsize, generations per epoch, report)"""
-    rollout_dtype: str = "float32"
-    """dtype of the whitened features and belief histories in imagined rollouts (the
-    memory-bound part); states, means, variances and returns are float64 either way, and fits
-    are always float64. float32 is about 1.5-2x faster; fitness differs from float64 by ~1e-4
-    relative (BENCHMARKS.md)"""
+    rollout_dtype: str = "float64"
+    """dtype of the belief histories in imagined rollouts (the memory-bound part); features,
+    means, variances, states and returns are float64 either way, and fits are always float64.
+    float32 makes a Pendulum generation about 1.3-1.5x faster and falls back to float64 where it
+    is not trusted (belief.FLOAT32_MAX_PRIOR_QUAD), but in our runs it changed learning by more
+    than seed noise on MountainCar (README, Results), so float64 is the default"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
