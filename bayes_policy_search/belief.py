@@ -98,8 +98,8 @@ class TrackedPosterior:
         batch: B, the number of particles (e.g. ``C * P``).
         capacity: the most updates this state will take (the horizon H).
         track: if False, :meth:`observe` is a no-op (the thesis's "sans hyperstate" ablation).
-        dtype: of the whitened features and the history (float32 halves the memory traffic
-            that dominates a rollout); means and variances are float64 whatever this is.
+        dtype: of the history (float32 halves the memory traffic that dominates a rollout);
+            features, means and variances are float64 whatever this is.
     """
 
     def __init__(

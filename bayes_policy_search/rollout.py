@@ -62,9 +62,9 @@ class RolloutEngine:
         embedding: the belief embedding fed to the policy, or None for a state-only policy.
         state_low, state_high: optional bounds; imagined states are clipped to them (the env's
             observation bounds, where finite).
-        dtype: of the whitened features and belief histories (see
-            :class:`~bayes_policy_search.belief.TrackedPosterior`); float32 is about twice as
-            fast. States, means, variances and returns are float64 either way.
+        dtype: of the belief histories (see
+            :class:`~bayes_policy_search.belief.TrackedPosterior`); float32 is faster (see
+            BENCHMARKS.md). Features, states, means, variances and returns are float64 either way.
     """
 
     def __init__(

@@ -67,7 +67,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--rollout-dtype",
         choices=["float32", "float64"],
-        help="dtype of the belief histories in imagined rollouts (default float32)",
+        help="dtype of the belief histories in imagined rollouts (default float64)",
     )
     p.add_argument(
         "--visited-starts",
