@@ -416,6 +416,9 @@ def bench_breakdown(args: argparse.Namespace) -> None:
         eng.evaluate(th, s0, nz)
         total += time.perf_counter() - t0
     print(f"total: {1e3 * total / args.repeats:.0f} ms per generation (mean of {args.repeats})")
+    nz1 = eng.draw_noise(1, gen)
+    one = 1e3 * median_time(lambda: eng.evaluate(th[:1], s0[:1], nz1), args.repeats)
+    print(f"the same rollout with C x P = 1 x 1 (per-op cost only): {one:.0f} ms")
     print("| part | ms / generation | share |\n|---|---|---|")
     for k, v in sorted(acc.items(), key=lambda kv: -kv[1]):
         print(f"| {k} | {1e3 * v / args.repeats:.0f} | {100 * v / total:.0f}% |")
