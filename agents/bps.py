@@ -97,6 +97,7 @@ class BayesPolicySearchAgent:
         self.callback = callback
         self.reward_fn = reward_fn or (spec.reward_fn if spec is not None else None)
         self.start_state_fn = start_state_fn or (spec.start_state_fn if spec is not None else None)
+        self.terminal_fn = spec.terminal_fn if spec is not None else None
         if config.reward == "known" and self.reward_fn is None:
             raise ValueError(
                 f"config.reward='known' but no reward function is known for {env_id!r}: pass "
@@ -345,6 +346,7 @@ class BayesPolicySearchAgent:
             embedding=self.embedding,
             state_low=self.state_low,
             state_high=self.state_high,
+            terminal_fn=self.terminal_fn if c.imagined_termination else None,
             dtype=self.rollout_dtype,
             device=self.device,
         )

@@ -46,6 +46,10 @@ class BPSConfig:
     """P, Monte Carlo particles per candidate"""
     gamma: float = 0.995
     """discount of the imagined return"""
+    imagined_termination: bool = False
+    """end imagined particles where the env's known termination function (EnvSpec.terminal_fn,
+    e.g. MountainCar's goal) says the real episode would end; the thesis's rollouts never end
+    (4.2), so a particle at MountainCar's goal keeps collecting the learned +100"""
     visited_starts: float = 0.0
     """fraction of the P start states of the imagined rollouts drawn from the states visited by
     the policy's real episodes so far (random episodes excluded) instead of the reset

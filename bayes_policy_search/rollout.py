@@ -62,6 +62,9 @@ class RolloutEngine:
         embedding: the belief embedding fed to the policy, or None for a state-only policy.
         state_low, state_high: optional bounds; imagined states are clipped to them (the env's
             observation bounds, where finite).
+        terminal_fn: optional ``(s, a, s') -> bool`` termination of the env (e.g. MountainCar's
+            goal): a particle that terminates earns no reward after that step, as the real
+            episode would end. None: rollouts never end (the thesis, section 4.2).
         dtype: of the belief histories (see
             :class:`~bayes_policy_search.belief.TrackedPosterior`); float32 is faster (see
             BENCHMARKS.md). Features, states, means, variances and returns are float64 either way.
@@ -82,6 +85,7 @@ class RolloutEngine:
         embedding: BeliefEmbedding | None = None,
         state_low: Tensor | None = None,
         state_high: Tensor | None = None,
+        terminal_fn: RewardFn | None = None,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
     ) -> None:
@@ -116,6 +120,7 @@ class RolloutEngine:
         self.state_low = None if state_low is None else torch.as_tensor(state_low).to(**kw)
         self.state_high = None if state_high is None else torch.as_tensor(state_high).to(**kw)
         self.discounts = [self.gamma**t for t in range(self.horizon)]
+        self.terminal_fn = terminal_fn
         self._float64_fallback = False
 
     # ------------------------------------------------------------------ noise
@@ -206,6 +211,7 @@ class RolloutEngine:
 
         s = start_states.to(**kw).unsqueeze(0).expand(C, P, self.state_dim).reshape(B, -1)
         total = torch.zeros(B, **kw)
+        alive = None if self.terminal_fn is None else torch.ones(B, **kw)
         if record:
             states = [s.reshape(C, P, -1)]
             actions, rewards = [], []
@@ -232,6 +238,9 @@ class RolloutEngine:
                 r = self.reward_model.outputs(xr, self.reward_model.ungrouped(y_r)).squeeze(-1)
             else:
                 r = self.reward_fn(s, a, s_next)
+            if alive is not None:  # no reward after the step that ended the episode
+                r = r * alive
+                alive = alive * ~self.terminal_fn(s, a, s_next)
             total += self.discounts[t] * r
             if record:
                 states.append(s_next.reshape(C, P, -1))

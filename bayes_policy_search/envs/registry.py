@@ -35,6 +35,8 @@ class EnvSpec:
     """Which arguments the true reward depends on: "sa" or "sas"."""
     shaped: bool = False
     """True when reward_fn is a shaping, i.e. differs from the env's own reward."""
+    terminal_fn: RewardFn | None = None
+    """(s, a, s_next) -> (...,) bool, the env's ``terminated`` (goal reached); None: unknown."""
 
     def __post_init__(self) -> None:
         if self.reward_inputs not in _REWARD_INPUTS:
@@ -63,6 +65,7 @@ _KNOWN_SPECS: dict[str, EnvSpec] = {
             rewards.mountain_car_reward,
             rewards.mountain_car_start_states,
             reward_inputs="sas",
+            terminal_fn=rewards.mountain_car_terminal,
         ),
         # The env pays +1 per step; cos(pole angle) is the thesis's shaping (4.2).
         EnvSpec(

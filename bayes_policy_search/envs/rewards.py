@@ -99,13 +99,18 @@ MOUNTAIN_CAR_GOAL_VELOCITY = 0.0
 MOUNTAIN_CAR_START_LOW, MOUNTAIN_CAR_START_HIGH = -0.6, -0.4  # reset: pos ~ U(-0.6, -0.4), vel 0
 
 
-def mountain_car_reward(s: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
-    """MountainCarContinuous-v0 reward. s_next: (..., 2) [position, velocity], a: (..., 1)."""
+def mountain_car_terminal(s: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
+    """MountainCarContinuous-v0 ``terminated`` (the goal is reached): (...,) bool."""
     _check_last_dim("s_next", s_next, 2, "MountainCarContinuous-v0")
-    _check_last_dim("a", a, 1, "MountainCarContinuous-v0")
-    reached = (s_next[..., 0] >= MOUNTAIN_CAR_GOAL_POSITION) & (
+    return (s_next[..., 0] >= MOUNTAIN_CAR_GOAL_POSITION) & (
         s_next[..., 1] >= MOUNTAIN_CAR_GOAL_VELOCITY
     )
+
+
+def mountain_car_reward(s: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
+    """MountainCarContinuous-v0 reward. s_next: (..., 2) [position, velocity], a: (..., 1)."""
+    _check_last_dim("a", a, 1, "MountainCarContinuous-v0")
+    reached = mountain_car_terminal(s, a, s_next)
     control = a[..., 0] ** 2  # not clipped: the env penalises the action it was given
     return 100.0 * reached.to(control.dtype) - 0.1 * control
 
