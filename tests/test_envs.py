@@ -127,6 +127,9 @@ def test_mountain_car_reward_matches_env(env_factory: Callable[..., gymnasium.En
     assert np.mean(np.abs(a) > 1.0) > 0.3  # the env penalises the unclipped action
     r_fn = _reward("MountainCarContinuous-v0", s, a, s_next)
     np.testing.assert_allclose(r_fn, np.array(r_list), rtol=0, atol=1e-10)
+    terminal = get_env_spec("MountainCarContinuous-v0").terminal_fn
+    t_fn = terminal(*(torch.as_tensor(v, dtype=torch.float64) for v in (s, a, s_next)))
+    np.testing.assert_array_equal(t_fn.numpy(), term)
 
 
 def test_inverted_double_pendulum_reward_matches_env(

@@ -304,3 +304,28 @@ def test_float32_history_falls_back_to_float64_far_from_the_data():
     for eng, rerun in ((eng32, True), (fresh, False)):
         near = eng.evaluate(zero, s0 - 5.5, eng.draw_noise(4, torch.Generator().manual_seed(2)))
         assert near.float64_rerun == rerun
+
+
+def test_terminal_fn_ends_the_reward_of_a_particle_after_its_terminating_step():
+    dyn, rew = _fitted_models()
+    policy = _policy(0)
+    g = torch.Generator().manual_seed(5)
+    th = torch.randn(2, policy.num_params, generator=g, dtype=f64)
+    s0 = torch.rand(6, S, generator=g, dtype=f64) * 2 - 1
+
+    def done(s, a, s_next):  # "the episode ends once the first state coordinate passes 0"
+        return s_next[..., 0] > 0.0
+
+    res = {}
+    for fn in (None, done):
+        eng = RolloutEngine(dyn, policy, horizon=8, gamma=0.9, reward_model=rew, terminal_fn=fn)
+        noise = eng.draw_noise(6, torch.Generator().manual_seed(6))
+        res[fn] = eng.evaluate(th, s0, noise, record=True)
+    free, ended = res[None], res[done]
+    torch.testing.assert_close(ended.states, free.states)  # the same imagined trajectories
+    term = done(None, None, free.states[:, :, 1:])  # (C, P, H): did step t end the episode?
+    alive = torch.cumprod(torch.cat([torch.ones_like(term[..., :1]), ~term[..., :-1]], -1), -1)
+    assert term.any() and not alive.all()
+    torch.testing.assert_close(ended.rewards, free.rewards * alive)
+    disc = 0.9 ** torch.arange(8, dtype=f64)
+    torch.testing.assert_close(ended.particle_returns, (ended.rewards * disc).sum(-1))
