@@ -70,6 +70,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="dtype of the belief histories in imagined rollouts (default float64)",
     )
     p.add_argument(
+        "--imagined-termination",
+        action="store_true",
+        help="end imagined particles at the env's known termination (e.g. MountainCar's goal)",
+    )
+    p.add_argument(
         "--visited-starts",
         type=float,
         help="fraction of imagined start states drawn from visited real states (default 0)",
@@ -95,6 +100,7 @@ def build_config(args: argparse.Namespace):
         "reward": args.reward,
         "rollout_dtype": args.rollout_dtype,
         "visited_starts": args.visited_starts,
+        "imagined_termination": True if args.imagined_termination else None,
         "eval_episodes": args.eval_episodes,
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}
