@@ -96,7 +96,7 @@ class BPSConfig:
     rollout_dtype: str = "float64"
     """dtype of the belief histories in imagined rollouts (the memory-bound part); features,
     means, variances, states and returns are float64 either way, and fits are always float64.
-    float32 makes a Pendulum generation about 1.3-1.5x faster and falls back to float64 where it
+    float32 makes a Pendulum generation about 1.2-1.3x faster and falls back to float64 where it
     is not trusted (belief.FLOAT32_MAX_PRIOR_QUAD), but in our runs it changed learning by more
     than seed noise on MountainCar (README, Results), so float64 is the default"""
     eval_episodes: int = 10
