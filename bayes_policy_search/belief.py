@@ -30,14 +30,15 @@ Precision: only the history (the rows ``g_j = d_j u_j``, the memory-bound part) 
 products run in ``dtype``. The whitened features ``psi``, ``|psi|^2``, the means (``phi^T w_0``
 from the raw features, plus ``c^T z``) and the states are always float64. On an ill-conditioned
 fit the whitening itself needs float64: ``L_0^-1`` has entries up to ``1 / sqrt(ridge)``, and a
-float32 ``psi`` there moved the fitness by 20 % (measured while writing this), while with float32
-only in the history the fitness stayed within 1e-3 of its own Monte Carlo standard error
-(tests/test_rollout.py allows 1e-2). Whitening bounds the normalised rows, ``|u_j| <= 1`` (``I -
-U^T U`` is a covariance between 0 and I), but the products still lose orthogonality where
-``|psi|^2`` is large, far from the data: above :data:`FLOAT32_MAX_PRIOR_QUAD` a float32 history
-is not trusted and the rollout engine recomputes in float64. The same recursion run on
-``A_0^-1`` itself (entries up to ``1 / ridge``) lost positive definiteness within 20 steps in
-float32.
+float32 ``psi`` there moved the fitness by 20 % (measured while writing this). With float32 only
+in the history, the fitness on a well-conditioned fit stays within 1e-7 of its own Monte Carlo
+standard error (tests/test_rollout.py allows 1e-2); on that ill-conditioned fit it stayed
+within 1e-3 before the fallback below existed (one measurement), and now falls back. Whitening
+bounds the normalised rows, ``|u_j| <= 1`` (``I - U^T U`` is a covariance between 0 and I), but
+the products still lose orthogonality where ``|psi|^2`` is large, far from the data: above
+:data:`FLOAT32_MAX_PRIOR_QUAD` a float32 history is not trusted and the rollout engine
+recomputes in float64. The same recursion run on ``A_0^-1`` itself (entries up to
+``1 / ridge``) lost positive definiteness within 20 steps in float32.
 
 **Real episodes** (:class:`DenseBelief`, one particle) keep the full Cholesky factor and use
 :func:`bayes_policy_search.models.blr.update` (thesis 3.3), O(D^2) per step whatever the episode

@@ -97,6 +97,11 @@ class RolloutEngine:
             raise ValueError("pass exactly one of reward_model (learned) or reward_fn (known)")
         if reward_inputs not in ("sa", "sas"):
             raise ValueError(f"reward_inputs must be 'sa' or 'sas', received {reward_inputs!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(
+                f"dtype must be torch.float32 or torch.float64 (the belief history), received "
+                f"{dtype}"
+            )
         if (embedding is None) != (policy.belief_dim == 0):
             raise ValueError(
                 f"policy.belief_dim={policy.belief_dim} but embedding is "

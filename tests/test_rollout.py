@@ -188,6 +188,8 @@ def test_engine_rejects_bad_arguments():
         RolloutEngine(dyn, policy, horizon=3, gamma=0.9)
     with pytest.raises(ValueError, match="belief_dim"):
         RolloutEngine(dyn, _policy(2), horizon=3, gamma=0.9, reward_model=rew)
+    with pytest.raises(ValueError, match="dtype"):
+        RolloutEngine(dyn, policy, horizon=3, gamma=0.9, reward_model=rew, dtype=torch.float16)
     eng = RolloutEngine(dyn, policy, horizon=3, gamma=0.9, reward_model=rew)
     gen = torch.Generator().manual_seed(0)
     with pytest.raises(ValueError, match="thetas"):
@@ -268,14 +270,19 @@ def test_float32_history_matches_float64_engine(ill_conditioned):
         )
         out[dtype] = eng.evaluate(th, s0, eng.draw_noise(7, torch.Generator().manual_seed(1)))
     assert torch.isfinite(out[torch.float32].particle_returns).all()
-    # far below the Monte Carlo error of the fitness itself (its standard error over particles)
     ref = out[f64]
+    if ill_conditioned:
+        # fitted variances reach far above FLOAT32_MAX_PRIOR_QUAD noise variances here, so the
+        # engine must not trust float32: the generation is float64, bit for bit
+        assert out[torch.float32].float64_rerun
+        torch.testing.assert_close(out[torch.float32].returns, ref.returns, rtol=0, atol=0)
+        return
+    assert not out[torch.float32].float64_rerun  # trusted: it really ran in float32
+    assert not torch.equal(out[torch.float32].returns, ref.returns)
+    # far below the Monte Carlo error of the fitness itself (its standard error over particles)
     std_err = ref.particle_returns.std(-1) / ref.particle_returns.shape[-1] ** 0.5
     diff = (out[torch.float32].returns - ref.returns).abs()
     assert (diff <= 0.01 * std_err).all(), (diff / std_err).max()
-    if not ill_conditioned:  # here float32 is trusted, so it really ran in float32
-        assert not out[torch.float32].float64_rerun
-        assert not torch.equal(out[torch.float32].returns, out[f64].returns)
 
 
 def test_float32_history_falls_back_to_float64_far_from_the_data():
