@@ -331,12 +331,13 @@ class BayesPolicySearchAgent:
         if hasattr(self.policy, "set_input_normalization"):
             self.policy.set_input_normalization(obs.mean(0), obs.std(0))
 
-    def rollout_engine(self) -> RolloutEngine:
+    def rollout_engine(self, horizon: int | None = None) -> RolloutEngine:
+        """The batched rollout engine on the current models (``horizon`` None: config's H)."""
         c = self.config
         return RolloutEngine(
             self.dynamics,
             self.policy,
-            horizon=c.horizon,
+            horizon=c.horizon if horizon is None else horizon,
             gamma=c.gamma,
             reward_model=self.reward_model,
             reward_fn=self.reward_fn if self.reward_model is None else None,
@@ -396,7 +397,11 @@ class BayesPolicySearchAgent:
         t1 = time.perf_counter()
         x0 = self.policy.get_flat().detach().cpu().numpy()
         result = self.cmaes.optimize(fitness, x0, callback=on_generation)
-        self.policy.set_flat(torch.as_tensor(result.theta, dtype=torch.float64))
+        theta = torch.as_tensor(result.theta, dtype=torch.float64)
+        if c.keep_incumbent:
+            theta, check = self.incumbent_check(torch.as_tensor(x0), theta, engine)
+            scalars.update(check)
+        self.policy.set_flat(theta)
         scalars["time/optimise_s"] = time.perf_counter() - t1
         last = result.history[-1]
         scalars.update(
@@ -417,6 +422,32 @@ class BayesPolicySearchAgent:
         scalars.update(self._imagined_vs_real(engine, ep))
         self._add_episode(ep)
         self._log_episode(ep, scalars)
+
+    def incumbent_check(
+        self, incumbent: Tensor, candidate: Tensor, engine: RolloutEngine | None = None
+    ) -> tuple[Tensor, dict[str, float]]:
+        """The better of two flat policies under the current models (``config.keep_incumbent``).
+
+        Both are scored on the same fresh start states and noise, ``config.eval_particles``
+        particles over ``config.incumbent_horizon`` steps; these draws are independent of the
+        ones CMA-ES selected on, so neither score carries the optimiser's selection bias. Ties go
+        to the candidate. Returns the chosen vector and the logged ``cmaes/*`` scalars.
+        """
+        c = self.config
+        horizon = c.incumbent_horizon or c.horizon
+        if engine is None or engine.horizon != horizon:
+            engine = self.rollout_engine(horizon)
+        s0 = self.sample_start_states(c.eval_particles)
+        noise = engine.draw_noise(c.eval_particles, self.rollout_generator)
+        thetas = torch.stack([incumbent, candidate]).to(self.device, torch.float64)
+        inc_ret, cand_ret = engine.evaluate(thetas, s0, noise).returns.tolist()
+        keep = inc_ret > cand_ret or not math.isfinite(cand_ret)
+        scalars = {
+            "cmaes/incumbent_return": inc_ret,
+            "cmaes/candidate_return": cand_ret,
+            "cmaes/kept_incumbent": float(keep),
+        }
+        return (incumbent if keep else candidate).to(torch.float64), scalars
 
     def _model_error(self, ep: Episode) -> dict[str, float]:
         """One-step error of the fitted models on the new episode, before it is added."""

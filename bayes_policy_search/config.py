@@ -99,6 +99,15 @@ class BPSConfig:
     float32 makes a Pendulum generation about 1.2-1.3x faster and falls back to float64 where it
     is not trusted (belief.FLOAT32_MAX_PRIOR_QUAD), but in our runs it changed learning by more
     than seed noise on MountainCar (README, Results), so float64 is the default"""
+    keep_incumbent: bool = False
+    """after CMA-ES, re-evaluate its choice and the previous epoch's policy on fresh common
+    random numbers (``eval_particles`` particles, ``incumbent_horizon`` steps) under the newly
+    fitted models and keep the better one. Not in the thesis: Algorithm 2 always takes the new
+    policy, and a restart at sigma0 = 2 can end an epoch worse than it began (MountainCar fell
+    from 93 to -100 after solving, README Results)"""
+    incumbent_horizon: int | None = None
+    """imagined steps of the incumbent check (None: ``horizon``). Longer than H, it judges the
+    two policies on more of the episode than the fitness sees"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
@@ -138,6 +147,13 @@ class BPSConfig:
         if self.rollout_dtype not in ("float32", "float64"):
             raise ValueError(
                 f"rollout_dtype must be 'float32' or 'float64', received {self.rollout_dtype!r}"
+            )
+        if self.incumbent_horizon is not None and (
+            not isinstance(self.incumbent_horizon, int) or self.incumbent_horizon < 1
+        ):
+            raise ValueError(
+                f"incumbent_horizon must be an integer >= 1 or None, "
+                f"received {self.incumbent_horizon!r}"
             )
         if self.belief_dim is not None and self.belief_dim < 1:
             raise ValueError(f"belief_dim must be >= 1 or None, received {self.belief_dim}")

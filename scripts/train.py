@@ -79,6 +79,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         type=float,
         help="fraction of imagined start states drawn from visited real states (default 0)",
     )
+    p.add_argument(
+        "--keep-incumbent",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="keep the previous policy where CMA-ES's choice scores lower on fresh imagined "
+        "rollouts (default: the env's config)",
+    )
+    p.add_argument(
+        "--incumbent-horizon",
+        type=int,
+        help="imagined steps of that check (default: the env's config, else --horizon)",
+    )
     p.add_argument("--eval-episodes", type=int, help="evaluation episodes after each episode")
     p.add_argument("--quiet", action="store_true", help="no console progress")
     p.add_argument(
@@ -101,6 +113,8 @@ def build_config(args: argparse.Namespace):
         "rollout_dtype": args.rollout_dtype,
         "visited_starts": args.visited_starts,
         "imagined_termination": True if args.imagined_termination else None,
+        "keep_incumbent": args.keep_incumbent,
+        "incumbent_horizon": args.incumbent_horizon,
         "eval_episodes": args.eval_episodes,
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}

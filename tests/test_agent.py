@@ -249,3 +249,37 @@ def test_visited_starts_mix_reset_draws_with_states_of_policy_episodes():
     assert all(from_data[20:]) and not any(from_data[:20])
     with pytest.raises(ValueError, match="visited_starts"):
         tiny(visited_starts=1.5)
+
+
+def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
+    config = tiny(
+        reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30
+    )
+    agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0)
+    agent.learn(1)
+    agent.fit_models()
+    n = agent.policy.num_params
+    still = torch.zeros(n, dtype=torch.float64)  # a = 0 everywhere
+    spin = still.clone()
+    spin[-1] = 10.0  # output bias: full torque one way, the pendulum spins up
+    # the slow, obvious judge: many more particles than the check uses
+    engine = agent.rollout_engine(30)
+    g = torch.Generator().manual_seed(123)
+    s0 = agent.sample_start_states(2000)
+    truth = engine.evaluate(torch.stack([still, spin]), s0, engine.draw_noise(2000, g)).returns
+    assert abs(float(truth[0] - truth[1])) > 10.0  # the premise: the model tells them apart
+    better, worse = (still, spin) if truth[0] > truth[1] else (spin, still)
+    kept, scalars = agent.incumbent_check(better, worse)
+    assert torch.equal(kept, better) and scalars["cmaes/kept_incumbent"] == 1.0
+    assert scalars["cmaes/incumbent_return"] > scalars["cmaes/candidate_return"]
+    taken, scalars = agent.incumbent_check(worse, better)
+    assert torch.equal(taken, better) and scalars["cmaes/kept_incumbent"] == 0.0
+    # and inside learn: the chosen policy is the logged winner
+    agent.learn(2)
+    h = agent.history[-1]
+    assert {"cmaes/incumbent_return", "cmaes/candidate_return"} <= set(h)
+    assert h["cmaes/kept_incumbent"] == float(
+        h["cmaes/incumbent_return"] > h["cmaes/candidate_return"]
+    )
+    with pytest.raises(ValueError, match="incumbent_horizon"):
+        tiny(incumbent_horizon=0)
