@@ -114,6 +114,8 @@ class BayesPolicySearchAgent:
             delta=config.delta_targets,
             kernel=config.kernel,
             noise_std_floor=config.noise_std_floor,
+            max_lengthscale=config.max_lengthscale,
+            max_snr=config.max_snr,
             seed=self.seed,
         )
         self.reward_model: BLRRegressor | None = None
@@ -123,7 +125,11 @@ class BayesPolicySearchAgent:
             # hand-set hyperparameters are in raw reward units: no target standardisation, and
             # the regressor's own noise floor (the config's is for standardised units)
             if prior is None:
-                extra = {"noise_std_floor": config.noise_std_floor}
+                extra = {
+                    "noise_std_floor": config.noise_std_floor,
+                    "max_lengthscale": config.max_lengthscale,
+                    "max_snr": config.max_snr,
+                }
             else:
                 extra = {
                     "lengthscale": prior.lengthscale,

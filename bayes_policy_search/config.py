@@ -73,6 +73,13 @@ class BPSConfig:
     dynamics the fit drives the noise to any floor; at 1e-3 the fitted posterior is so
     ill-conditioned that imagined states leave the data and the policy fails (eval -666 vs
     -164 at 1e-2 after 2 episodes, seed 0)"""
+    max_lengthscale: float | None = 100.0
+    """soft upper bound of fitted length-scales, in input stds (BLRRegressor.
+    hyperparameter_penalty; None: LML alone, as the thesis)"""
+    max_snr: float | None = 500.0
+    """soft upper bound of the fitted signal-to-noise ratio (same penalty; None: no bound).
+    Without the two bounds the Pendulum reward fit of seed 6 ran off to sf = 3e5 and the policy
+    chased +2700 per step the model promised where the true reward is -13"""
     reward: str = "learned"
     """learned: a BLR reward model; known: the env's torch reward function"""
     reward_features: int = 150

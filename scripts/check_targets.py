@@ -42,6 +42,9 @@ def run_seed(job: tuple[str, int, int, dict]) -> dict:
         "rollout/imagined_return_H",
         "rollout/real_return_H",
         "cmaes/float64_reruns",
+        "cmaes/kept_incumbent",
+        "cmaes/incumbent_return",
+        "cmaes/candidate_return",
     )
     return {
         "env": env_id,

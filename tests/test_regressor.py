@@ -132,3 +132,46 @@ def test_constructor_bad_input_and_predict_before_fit():
         BLRRegressor(1, 2, delta=True)
     with pytest.raises(RuntimeError, match="call fit"):
         BLRRegressor(2, 1).predict(torch.zeros(1, 2, dtype=f64))
+
+
+def _pendulum_reward_data(n=300, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    th = (torch.rand(n, generator=g, dtype=f64) * 2 - 1) * math.pi
+    td = (torch.rand(n, generator=g, dtype=f64) * 2 - 1) * 8
+    a = (torch.rand(n, generator=g, dtype=f64) * 2 - 1) * 2
+    x = torch.stack([th.cos(), th.sin(), td, a], -1)
+    return x, -(th**2 + 0.1 * td**2 + 0.001 * a**2).unsqueeze(-1)
+
+
+def _snr(m):
+    return float(m.features.log_signal_std.exp() * m.prior_var.sqrt() / m.noise_var.sqrt())
+
+
+def test_hyperparameter_penalty_keeps_the_lml_fit_in_bounds():
+    x, y = _pendulum_reward_data()
+    free = BLRRegressor(4, 1, 150, noise_std_floor=1e-2, max_lengthscale=None, max_snr=None)
+    free.fit(x, y)
+    # the premise: by LML alone this quadratic target sends a length-scale off to the 1e4s
+    assert float(free.features.lengthscale.max()) > 1e3 and _snr(free) > 1e3
+    assert float(free.hyperparameter_penalty()) == 0.0
+    m = BLRRegressor(4, 1, 150, noise_std_floor=1e-2)
+    m.fit(x, y)
+    # a soft wall: the fit may lean into it, a few % past the bound in log terms
+    log_l = m.features.log_lengthscale.detach()
+    assert float(log_l.abs().max()) / math.log(100.0) < 1.1
+    assert math.log(_snr(m)) / math.log(500.0) < 1.1
+
+
+def test_hyperparameter_penalty_formula():
+    m = BLRRegressor(3, 1, 8, max_lengthscale=50.0, max_snr=200.0, prior_std=2.0)
+    with torch.no_grad():
+        m.features.log_lengthscale.copy_(torch.tensor([[0.3, 5.0, -4.5]], dtype=f64))
+        m.features.log_signal_std.fill_(3.0)
+    slow = 0.0
+    for v in [0.3, 5.0, -4.5]:
+        slow += (v / math.log(50.0)) ** 30
+    sigma = math.sqrt(float(m.noise_var[0]))
+    slow += (math.log(math.exp(3.0) * 2.0 / sigma) / math.log(200.0)) ** 30
+    assert math.isclose(float(m.hyperparameter_penalty()), slow, rel_tol=1e-12)
+    with pytest.raises(ValueError, match="max_snr"):
+        BLRRegressor(3, 1, 8, max_snr=0.5)

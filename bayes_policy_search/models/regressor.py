@@ -51,6 +51,9 @@ class BLRRegressor(nn.Module):
         noise_std_floor: lower bound of the fitted noise std (normalised units).
         normalize_targets: standardise targets; off, targets are used as given (for
             hand-set hyperparameters in raw units).
+        max_lengthscale: soft bound on the fitted length-scales relative to the input std
+            (and ``1 / max_lengthscale`` below), see :meth:`hyperparameter_penalty`; None: none.
+        max_snr: soft bound on the fitted signal-to-noise ratio ``tau sf / sigma``; None: none.
         seed: seed of the random features (drawn once, stored as buffers).
     """
 
@@ -69,6 +72,8 @@ class BLRRegressor(nn.Module):
         prior_std: float = 1.0,
         noise_std_floor: float = 1e-3,
         normalize_targets: bool = True,
+        max_lengthscale: float | None = 100.0,
+        max_snr: float | None = 500.0,
         seed: int = 0,
     ) -> None:
         super().__init__()
@@ -82,6 +87,9 @@ class BLRRegressor(nn.Module):
         ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, received {v}")
+        for name, v in (("max_lengthscale", max_lengthscale), ("max_snr", max_snr)):
+            if v is not None and not (math.isfinite(v) and v > 1):
+                raise ValueError(f"{name} must be finite and > 1 (or None), received {v}")
         if noise_std <= noise_std_floor:
             raise ValueError(
                 f"noise_std ({noise_std}) must exceed noise_std_floor ({noise_std_floor})"
@@ -97,6 +105,8 @@ class BLRRegressor(nn.Module):
         self.delta = bool(delta)
         self.normalize_targets = bool(normalize_targets)
         self.noise_std_floor = float(noise_std_floor)
+        self.max_lengthscale = None if max_lengthscale is None else float(max_lengthscale)
+        self.max_snr = None if max_snr is None else float(max_snr)
         G = 1 if shared_covariance else self.out_dim
         self.num_groups = G
         self.targets_per_group = self.out_dim if shared_covariance else 1
@@ -128,6 +138,32 @@ class BLRRegressor(nn.Module):
     def noise_var(self) -> Tensor:
         """``(G,)`` noise variance in normalised target units, >= ``noise_std_floor^2``."""
         return self.noise_std_floor**2 + torch.exp(2 * self.log_noise_excess)
+
+    def hyperparameter_penalty(self) -> Tensor:
+        """Soft bounds on the hyperparameters, added to the negative LML when fitting.
+
+        ``sum_i (log l_i / log l_max)^p + sum_g (log(tau sf / sigma) / log snr_max)^p``, p = 30:
+        about 0 inside the bounds, a steep wall beyond them (PILCO's "hypCurb", Deisenroth &
+        Rasmussen 2011, with its defaults l_max = 100 input stds, snr_max = 500). Without it the
+        LML can run off to a degenerate optimum: on Pendulum's quadratic reward (seed 6, two
+        episodes) it chose sf = 3e5 with l = 3e8 and 50 on cos and sin, near-polynomial features
+        that fit the data and predicted +2700 per step at an unvisited corner of the state box,
+        where the true reward is about -13 (results/oneoff/pendulum_offmanifold_seed6.txt).
+        The thesis fits by LML alone (3.1) and does not discuss this.
+        """
+        p = 30
+        pen = torch.zeros((), dtype=torch.float64)
+        if self.max_lengthscale is not None:
+            log_l = self.features.log_lengthscale
+            pen = pen + (log_l / math.log(self.max_lengthscale)).pow(p).sum()
+        if self.max_snr is not None:
+            log_snr = (
+                self.features.log_signal_std
+                + 0.5 * self.prior_var.log()
+                - 0.5 * self.noise_var.log()
+            )
+            pen = pen + (log_snr / math.log(self.max_snr)).pow(p).sum()
+        return pen
 
     # ------------------------------------------------------------------ transforms
     def _check_x(self, x: Tensor, name: str = "x") -> Tensor:
@@ -251,7 +287,8 @@ class BLRRegressor(nn.Module):
         return FitResult(nll, iterations if fit_hyperparameters else 0, restarts)
 
     def _lbfgs(self, params: list[nn.Parameter], xn: Tensor, tn: Tensor, iters: int) -> float:
-        """Minimise the negative LML with L-BFGS (strong Wolfe line search); returns its value.
+        """Minimise the negative LML plus :meth:`hyperparameter_penalty` with L-BFGS (strong
+        Wolfe line search); returns its value.
 
         If the search runs into non-finite values the parameters it started from are kept.
         """
@@ -269,7 +306,8 @@ class BLRRegressor(nn.Module):
 
         def closure() -> Tensor:
             opt.zero_grad()
-            loss = -blr.log_marginal_likelihood(self._posterior(xn, tn)).sum() * scale
+            nlml = -blr.log_marginal_likelihood(self._posterior(xn, tn)).sum()
+            loss = (nlml + self.hyperparameter_penalty()) * scale
             if torch.isfinite(loss):
                 loss.backward()
             return loss
@@ -280,13 +318,19 @@ class BLRRegressor(nn.Module):
             pass
         with torch.no_grad():
             try:
-                final = float(-blr.log_marginal_likelihood(self._posterior(xn, tn)).sum())
+                final = float(
+                    -blr.log_marginal_likelihood(self._posterior(xn, tn)).sum()
+                    + self.hyperparameter_penalty()
+                )
             except ValueError:
                 final = math.inf
             if not math.isfinite(final):
                 for p, s0 in zip(params, start):
                     p.copy_(s0)
-                final = float(-blr.log_marginal_likelihood(self._posterior(xn, tn)).sum())
+                final = float(
+                    -blr.log_marginal_likelihood(self._posterior(xn, tn)).sum()
+                    + self.hyperparameter_penalty()
+                )
         return final
 
     @torch.no_grad()
