@@ -12,6 +12,7 @@ later evaluation stays at or above it. Finished seeds already in --out are not r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -28,12 +29,15 @@ def run_seed(job: tuple[str, int, int, dict]) -> dict:
 
     torch.set_num_threads(1)
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search.config import CMAESConfig, thesis_config
+    from bayes_policy_search.config import CMAESConfig, RewardPrior, thesis_config
 
     t0 = time.perf_counter()
     kwargs = dict(overrides)
     if isinstance(kwargs.get("cmaes"), dict):  # --set 'cmaes={"generations": 150}'
         kwargs["cmaes"] = CMAESConfig(**kwargs["cmaes"])
+    if isinstance(kwargs.get("reward_prior"), dict):  # --set 'reward_prior={"prior_std": 50}'
+        base = thesis_config(env_id).reward_prior or RewardPrior()
+        kwargs["reward_prior"] = dataclasses.replace(base, **kwargs["reward_prior"])
     config = thesis_config(env_id, episodes=episodes, **kwargs)
     agent = BayesPolicySearchAgent(env_id, config, seed=seed).learn()
     keys = (
