@@ -14,6 +14,7 @@ common to all candidates of that generation, so the policy cannot overfit 30 fix
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -77,12 +78,12 @@ class BayesPolicySearchAgent:
         start_state_fn: Callable[[int, torch.Generator], Tensor] | None = None,
         callback: Callback | None = None,
     ) -> None:
+        self._env_factory: Callable[[], gymnasium.Env] | None = None
         if isinstance(env, str):
             env_id = env
             spec = get_env_spec(env_id)
-            env = make_env(env_id)
-            if spec.shaped:
-                env = ShapedRewardWrapper(env, spec.reward_fn)
+            self._env_factory = functools.partial(_make_agent_env, env_id)
+            env = self._env_factory()
         else:
             env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
             spec = get_env_spec(env_id) if env.spec is not None else None
@@ -176,6 +177,7 @@ class BayesPolicySearchAgent:
             self.logger.text("hyperparameters", config.to_json())
         self._live: list[DenseBelief] | None = None
         self._fitted = False
+        self._eval_envs: list[gymnasium.Env] = []
 
     # ------------------------------------------------------------------ public surface
     def learn(
@@ -256,7 +258,7 @@ class BayesPolicySearchAgent:
         with torch.no_grad():
             e = None
             if self.embedding is not None:
-                if self._live is not None and self._fitted and s.shape[0] == 1:
+                if self._live is not None and self._fitted and s.shape[0] == self._live[0].batch:
                     e = self.embedding(self._live).to(torch.float64)
                 else:
                     e = torch.zeros(s.shape[0], self.belief_dim, dtype=torch.float64)
@@ -264,29 +266,43 @@ class BayesPolicySearchAgent:
         a = a.numpy().astype(self.env.action_space.dtype)
         return (a[0] if single else a), None
 
-    def reset_belief(self) -> None:
-        """Start a real episode's belief at the fitted posterior."""
+    # the evaluation harness may run episodes in lockstep with batched beliefs
+    batched_episodes = True
+
+    def reset_belief(self, num: int | None = None) -> None:
+        """Start a real episode's belief at the fitted posterior; ``num`` beliefs for that many
+        episodes in lockstep (then :meth:`observe` and :meth:`predict` take ``(num, ...)``)."""
         if not self._fitted:
             self._live = None
             return
-        self._live = [DenseBelief(m) for m in self._models()]
+        self._live = [DenseBelief(m, batch=num) for m in self._models()]
 
-    def observe(self, s: np.ndarray, a: np.ndarray, r: float, s_next: np.ndarray) -> None:
-        """BayesUpdate of the live belief with a real transition (Algorithm 2, lines 8-11)."""
+    def observe(self, s: np.ndarray, a: np.ndarray, r: Any, s_next: np.ndarray) -> None:
+        """BayesUpdate of the live belief with a real transition (Algorithm 2, lines 8-11):
+        ``s (S,)``, ``a (A,)``, a float ``r``, ``s_next (S,)``, or one row per lockstep episode."""
         if self._live is None:
             return
-        s_t = torch.as_tensor(np.asarray(s, np.float64)).reshape(1, -1)
-        a_t = torch.as_tensor(np.asarray(a, np.float64)).reshape(1, -1)
-        s2 = torch.as_tensor(np.asarray(s_next, np.float64)).reshape(1, -1)
+        s_t = torch.as_tensor(np.asarray(s, np.float64)).reshape(-1, self.state_dim)
+        a_t = torch.as_tensor(np.asarray(a, np.float64)).reshape(-1, self.action_dim)
+        s2 = torch.as_tensor(np.asarray(s_next, np.float64)).reshape(-1, self.state_dim)
+        r_t = torch.as_tensor(np.asarray(r, np.float64)).reshape(-1, 1)
+        if not s_t.shape[0] == a_t.shape[0] == s2.shape[0] == r_t.shape[0] == self._live[0].batch:
+            raise ValueError(
+                f"observe expects {self._live[0].batch} transition(s) (the live belief's "
+                f"batch), received s {tuple(s_t.shape)}, a {tuple(a_t.shape)}, "
+                f"r {tuple(r_t.shape)}, s_next {tuple(s2.shape)}"
+            )
         x = torch.cat([s_t, a_t], -1)
-        targets = [(x, self.dynamics, self.dynamics.targets(x, s2))]
+        targets = [(x, self.dynamics.targets(x, s2))]
         if self.reward_model is not None:
             xr = x if self.config.reward_inputs == "sa" else torch.cat([x, s2], -1)
-            r_t = torch.tensor([[float(r)]], dtype=torch.float64)
-            targets.append((xr, self.reward_model, self.reward_model.targets(xr, r_t)))
+            targets.append((xr, self.reward_model.targets(xr, r_t)))
         with torch.no_grad():
-            for belief, (xi, _model, t) in zip(self._live, targets):
-                belief.observe_raw(xi[0], t[0])
+            for belief, (xi, t) in zip(self._live, targets):
+                if belief.batched:
+                    belief.observe_raw(xi, t)
+                else:
+                    belief.observe_raw(xi[0], t[0])
 
     # ------------------------------------------------------------------ Algorithm 2
     def _models(self) -> list[BLRRegressor]:
@@ -500,11 +516,17 @@ class BayesPolicySearchAgent:
         }
         if self.config.eval_episodes > 0:
             t0 = time.perf_counter()
+            # built from the id, the agent can make one env per evaluation episode, and the
+            # harness runs them in lockstep (same returns as one after another, ~10x faster)
+            n = self.config.eval_episodes
+            if self._env_factory is not None and len(self._eval_envs) < n:
+                self._eval_envs += [self._env_factory() for _ in range(n - len(self._eval_envs))]
             res = evaluate(
                 self,
                 self.env,
-                episodes=self.config.eval_episodes,
+                episodes=n,
                 max_steps=self.config.max_episode_steps,
+                envs=self._eval_envs or None,
             )
             info["eval/mean_return"] = res.mean
             info["eval/std_return"] = res.std
@@ -588,6 +610,13 @@ class BayesPolicySearchAgent:
             agent.logger.close()
             agent.logger = Logger(agent.tensorboard_log, purge_step=agent.num_episodes + 1)
         return agent
+
+
+def _make_agent_env(env_id: str) -> gymnasium.Env:
+    """The env an agent built from ``env_id`` runs on (shaped where the library shapes it)."""
+    spec = get_env_spec(env_id)
+    env = make_env(env_id)
+    return ShapedRewardWrapper(env, spec.reward_fn) if spec.shaped else env
 
 
 def _rng_state(rng: np.random.RandomState) -> dict[str, Any]:

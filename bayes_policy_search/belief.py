@@ -50,6 +50,7 @@ regressor itself is never touched.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -246,34 +247,56 @@ class TrackedPosterior:
 
 class DenseBelief:
     """The belief of a real episode: one posterior per model, full Cholesky factor, updated
-    with :func:`blr.update` (thesis 3.3) after every real step; O(D^2) per step."""
+    with :func:`blr.update` (thesis 3.3) after every real step; O(D^2) per step.
 
-    def __init__(self, model: BLRRegressor) -> None:
+    Args:
+        model: a fitted regressor (its posterior is where the belief starts).
+        batch: None for one episode; ``B`` for ``B`` episodes run in lockstep (evaluation), the
+            posterior then carries a batch dim after the group dim, ``(G, B, ...)``, and
+            :meth:`observe_raw` takes ``(B, ...)`` inputs.
+    """
+
+    def __init__(self, model: BLRRegressor, batch: int | None = None) -> None:
         self.model = model
-        self.post0 = model._require_posterior()
-        self.post = self.post0
-        self.w0 = blr.posterior_mean(self.post0)  # (G, D, M)
-        self.a0_inv = torch.cholesky_inverse(self.post0.chol)
+        post0 = model._require_posterior()
+        self.batched = batch is not None
+        self.batch = 1 if batch is None else int(batch)
+        if self.batched:  # (G, ...) -> (G, 1, ...): broadcasts against (G, B, ...) updates
+            fields = dataclasses.fields(post0)
+            post0 = dataclasses.replace(
+                post0, **{f.name: getattr(post0, f.name).unsqueeze(1) for f in fields}
+            )
+        self.post0 = post0
+        self.post = post0
+        self.w0 = blr.posterior_mean(post0)  # (G, [1,] D, M)
+        self.a0_inv = torch.cholesky_inverse(post0.chol)
         self.trace0 = self.a0_inv.diagonal(dim1=-2, dim2=-1).sum(-1)
         self.steps = 0
-        self.batch = 1
 
     def observe_raw(self, x: Tensor, t_norm: Tensor) -> None:
-        """Update with one real input ``x (in_dim,)`` and normalised target ``t_norm (O,)``."""
-        phi = self.model.phi(self.model.normalize_inputs(x))  # (G, D)
+        """Update with a real input ``x (in_dim,)`` and normalised target ``t_norm (O,)``, or
+        ``(B, in_dim)`` and ``(B, O)`` when batched."""
+        phi = self.model.phi(self.model.normalize_inputs(x))  # (G, [B,] D)
         self.post = blr.update(self.post, phi, self.model.grouped(t_norm))
         self.steps += 1
         if self.steps % REFACTORIZE_EVERY == 0:  # repair the round-off of many updates
             self.post = blr.refactorize(self.post)
 
     def embedding_statistics(self, mean_proj: Tensor, cov_dirs: Tensor) -> tuple[Tensor, Tensor]:
-        dw = (blr.posterior_mean(self.post) - self.w0).reshape(1, -1)
-        mean = dw @ mean_proj.to(dw.dtype)
+        dw = blr.posterior_mean(self.post) - self.w0  # (G, [B,] D, M)
+        dirs = cov_dirs.to(dw.dtype)
+        if self.batched:
+            dirs = dirs.unsqueeze(1)  # (G, 1, D, K)
         # r^T (A_0^-1 - A_t^-1) r = r^T A_0^-1 r - |L_t^-1 r|^2
-        z = torch.linalg.solve_triangular(self.post.chol, cov_dirs.to(dw.dtype), upper=False)
-        base = (cov_dirs * (self.a0_inv @ cov_dirs)).sum(-2)  # (G, K)
-        red = (base - z.pow(2).sum(-2)) / self.trace0[:, None]
-        return mean, red.reshape(1, -1)
+        z = torch.linalg.solve_triangular(self.post.chol, dirs, upper=False)
+        base = (dirs * (self.a0_inv @ dirs)).sum(-2)  # (G, [1,] K)
+        red = (base - z.pow(2).sum(-2)) / self.trace0[..., None]  # (G, [B,] K)
+        if not self.batched:
+            return dw.reshape(1, -1) @ mean_proj.to(dw.dtype), red.reshape(1, -1)
+        B = self.batch
+        dw = dw.expand(-1, B, -1, -1).movedim(1, 0).reshape(B, -1)  # rows as unbatched
+        red = red.expand(-1, B, -1).movedim(1, 0).reshape(B, -1)
+        return dw @ mean_proj.to(dw.dtype), red
 
 
 class BeliefEmbedding:

@@ -109,6 +109,80 @@ class EvalResult:
         return float(np.std(self.returns)) if self.returns else math.nan
 
 
+def run_episodes_lockstep(
+    envs: Sequence[gymnasium.Env],
+    agent: Any,
+    *,
+    seeds: Sequence[int],
+    max_steps: int | None = None,
+) -> list[Episode]:
+    """One episode per env (``envs[i]`` reset with ``seeds[i]``), all advanced together: one
+    ``agent.predict`` on ``(n, S)`` per step, and for an agent that tracks beliefs
+    ``reset_belief(num=n)`` and ``observe`` on ``(n, ...)`` rows. Each episode is what
+    :func:`run_episode` gives on its own env and seed (up to round-off). Rows of episodes that
+    have ended repeat their last transition, whose results are discarded.
+    """
+    n = len(seeds)
+    if len(envs) != n or len(set(map(id, envs))) != n:
+        raise ValueError(f"need {n} distinct envs for {n} seeds, received {len(envs)}")
+    tracks = hasattr(agent, "observe")
+    obs = []
+    for env, seed in zip(envs, seeds):
+        o, _ = env.reset(seed=seed)
+        obs.append(np.asarray(o, dtype=np.float64))
+        _check_finite("observation", obs[-1], 0)
+    obs_b = np.stack(obs)
+    if tracks and hasattr(agent, "reset_belief"):
+        agent.reset_belief(num=n)
+    space = envs[0].action_space
+    running = np.ones(n, dtype=bool)
+    terminated = np.zeros(n, dtype=bool)
+    traj: list[list[tuple]] = [[] for _ in range(n)]
+    last = [None] * n
+    t = 0
+    while running.any() and (max_steps is None or t < max_steps):
+        actions, _ = agent.predict(obs_b, deterministic=True)
+        actions = np.asarray(actions, dtype=space.dtype).reshape(n, *space.shape)
+        next_b, rew_b = obs_b.copy(), np.zeros(n)
+        t += 1
+        for i in np.flatnonzero(running):
+            nxt, r, term, trunc, _ = envs[i].step(actions[i])
+            nxt = np.asarray(nxt, dtype=np.float64)
+            _check_finite("observation", nxt, t)
+            _check_finite("reward", np.asarray(r), t)
+            last[i] = (obs_b[i], np.asarray(actions[i], dtype=np.float64), float(r), nxt)
+            traj[i].append(last[i])
+            next_b[i], rew_b[i] = nxt, float(r)
+            if term or trunc:
+                running[i], terminated[i] = False, bool(term)
+        if tracks:
+            rows = [last[i] for i in range(n)]  # an ended episode repeats its last transition
+            agent.observe(
+                np.stack([r[0] for r in rows]),
+                np.stack([r[1] for r in rows]),
+                np.array([r[2] for r in rows]),
+                np.stack([r[3] for r in rows]),
+            )
+        obs_b = next_b
+    S = envs[0].observation_space.shape[0]
+    out = []
+    for i in range(n):
+        T = len(traj[i])
+        O, A, R, O2 = zip(*traj[i]) if T else ((), (), (), ())
+        out.append(
+            Episode(
+                float(np.sum(R)),
+                T,
+                np.asarray(O).reshape(T, S),
+                np.asarray(A).reshape(T, -1),
+                np.asarray(R, dtype=np.float64),
+                np.asarray(O2).reshape(T, S),
+                bool(terminated[i]),
+            )
+        )
+    return out
+
+
 def evaluate(
     agent: Any,
     env: gymnasium.Env,
@@ -116,10 +190,27 @@ def evaluate(
     episodes: int = 10,
     seeds: Sequence[int] | None = None,
     max_steps: int | None = None,
+    envs: Sequence[gymnasium.Env] | None = None,
 ) -> EvalResult:
     """Returns of ``episodes`` evaluation episodes on fixed seeds (default
-    ``EVAL_SEED_OFFSET + i``), deterministic actions."""
+    ``EVAL_SEED_OFFSET + i``), deterministic actions.
+
+    With ``envs`` (at least one per seed, each a separate instance of the same task) and an
+    agent that declares ``batched_episodes = True``, the episodes run in lockstep
+    (:func:`run_episodes_lockstep`); otherwise one after another on ``env``. Both give the same
+    returns up to round-off.
+    """
     if seeds is None:
         seeds = [EVAL_SEED_OFFSET + i for i in range(episodes)]
+    seeds = list(seeds)
+    if (
+        envs is not None
+        and len(envs) >= len(seeds) > 1
+        and getattr(agent, "batched_episodes", False)
+    ):
+        eps = run_episodes_lockstep(
+            list(envs)[: len(seeds)], agent, seeds=seeds, max_steps=max_steps
+        )
+        return EvalResult(tuple(e.total_return for e in eps))
     returns = [run_episode(env, agent, seed=s, max_steps=max_steps).total_return for s in seeds]
     return EvalResult(tuple(returns))

@@ -5,6 +5,7 @@
     python scripts/bench.py memory                   # peak memory of one generation
     python scripts/bench.py scaling --threads 1      # time vs C x P, H, D; docs/scaling.png
     python scripts/bench.py breakdown --threads 1    # where a generation spends its time
+    python scripts/bench.py evaluation --threads 1   # evaluation episodes, lockstep vs not
 
 ``generation`` times the fitness of one CMA-ES population on models fitted to one random
 episode of the env, with belief tracking on and off, beside a reference that does what the
@@ -424,9 +425,42 @@ def bench_breakdown(args: argparse.Namespace) -> None:
         print(f"| {k} | {1e3 * v / args.repeats:.0f} | {100 * v / total:.0f}% |")
 
 
+def bench_evaluation(args: argparse.Namespace) -> None:
+    """The harness's 10 evaluation episodes (after every real episode), one after another vs
+    in lockstep, for an agent fitted on one random episode (its random initial policy)."""
+    import gymnasium
+
+    from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search.config import thesis_config
+    from bayes_policy_search.evaluation import evaluate
+
+    print("| env | episodes x steps | one after another s | lockstep s | ratio | max return diff |")
+    print("|---|---|---|---|---|---|")
+    for env_id in args.envs:
+        cfg = thesis_config(env_id, episodes=1, eval_episodes=0)
+        agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
+        agent.fit_models()
+        n = thesis_config(env_id).eval_episodes
+        envs = [gymnasium.make(env_id) for _ in range(n)]
+        seq_t, lock_t = [], []
+        for _ in range(args.repeats):  # interleaved
+            t0 = time.perf_counter()
+            seq = evaluate(agent, agent.env, episodes=n)
+            seq_t.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            lock = evaluate(agent, agent.env, episodes=n, envs=envs)
+            lock_t.append(time.perf_counter() - t0)
+        steps = agent.env.spec.max_episode_steps
+        diff = max(abs(a - b) for a, b in zip(seq.returns, lock.returns))
+        a, b = statistics.median(seq_t), statistics.median(lock_t)
+        print(f"| {env_id} | {n} x {steps} | {a:.2f} | {b:.2f} | {a / b:.1f}x | {diff:.1e} |")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("what", choices=["blr", "generation", "scaling", "breakdown", "memory"])
+    p.add_argument(
+        "what", choices=["blr", "generation", "scaling", "breakdown", "memory", "evaluation"]
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--envs", nargs="+", default=["Pendulum-v1", "MountainCarContinuous-v0"])
@@ -443,6 +477,7 @@ def main() -> int:
         "scaling": bench_scaling,
         "breakdown": bench_breakdown,
         "memory": bench_memory,
+        "evaluation": bench_evaluation,
     }[args.what](args)
     return 0
 

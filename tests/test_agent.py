@@ -283,3 +283,36 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     )
     with pytest.raises(ValueError, match="incumbent_horizon"):
         tiny(incumbent_horizon=0)
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0"])
+def test_lockstep_evaluation_equals_one_episode_after_another(env_id):
+    config = tiny(env_id, max_episode_steps=60, eval_episodes=0)
+    agent = BayesPolicySearchAgent(env_id, config, seed=2)
+    agent.learn()
+    seeds = [5, 6, 7, 8]
+    one_by_one = evaluate(agent, agent.env, seeds=seeds, max_steps=60)
+    envs = [gymnasium.make(env_id) for _ in seeds]
+    lockstep = evaluate(agent, agent.env, seeds=seeds, max_steps=60, envs=envs)
+    assert len(set(one_by_one.returns)) == len(seeds)  # different episodes, not one repeated
+    np.testing.assert_allclose(lockstep.returns, one_by_one.returns, rtol=1e-9, atol=1e-9)
+    # the policy really saw each episode's own belief: the embedding moved from 0
+    assert agent._live[0].batch == len(seeds)
+    e = agent.embedding(agent._live)
+    assert e.shape == (len(seeds), agent.belief_dim) and float(e.abs().min()) > 0
+    assert len({tuple(r) for r in e.numpy().round(12).tolist()}) == len(seeds)
+
+
+def test_lockstep_episodes_end_separately():
+    from bayes_policy_search.evaluation import run_episode, run_episodes_lockstep
+
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=0).learn()
+    envs = [gymnasium.make("Pendulum-v1", max_episode_steps=k) for k in (3, 9, 5)]
+    eps = run_episodes_lockstep(envs, agent, seeds=[1, 2, 3])
+    assert [e.steps for e in eps] == [3, 9, 5]
+    for env, seed, ep in zip(envs, [1, 2, 3], eps):
+        ref = run_episode(env, agent, seed=seed)
+        np.testing.assert_allclose(ep.rewards, ref.rewards, rtol=1e-10)
+        np.testing.assert_allclose(ep.observations, ref.observations, rtol=1e-10)
+    with pytest.raises(ValueError, match="distinct envs"):
+        run_episodes_lockstep([envs[0], envs[0]], agent, seeds=[1, 2])
