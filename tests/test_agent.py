@@ -189,11 +189,12 @@ def tiny_train_cmd(logdir, episodes=2, generations=2, *extra):
 
 
 def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
-    cmd = tiny_train_cmd(tmp_path)
+    cmd = tiny_train_cmd(tmp_path, 2, 2, "--keep-incumbent", "--incumbent-horizon", "6")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     (run_dir,) = list(tmp_path.iterdir())
-    assert json.loads((run_dir / "config.json").read_text())["horizon"] == 4
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["horizon"] == 4 and config["keep_incumbent"] and config["incumbent_horizon"] == 6
     assert (run_dir / "agent.pt").is_file()
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -207,6 +208,7 @@ def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
         "cmaes/best_fitness",
         "time/fit_s",
         "rollout/imagined_return_H",
+        "cmaes/kept_incumbent",
     ):
         assert tag in tags, tags
     assert [e.step for e in acc.Scalars("eval/mean_return")] == [1, 2]
