@@ -106,15 +106,16 @@ class BPSConfig:
     float32 makes a Pendulum generation about 1.2-1.3x faster and falls back to float64 where it
     is not trusted (belief.FLOAT32_MAX_PRIOR_QUAD), but in our runs it changed learning by more
     than seed noise on MountainCar (README, Results), so float64 is the default"""
-    keep_incumbent: bool = False
+    keep_incumbent: bool = True
     """after CMA-ES, re-evaluate its choice and the previous epoch's policy on fresh common
     random numbers (``eval_particles`` particles, ``incumbent_horizon`` steps) under the newly
     fitted models and keep the better one. Not in the thesis: Algorithm 2 always takes the new
     policy, and a restart at sigma0 = 2 can end an epoch worse than it began (MountainCar fell
-    from 93 to -100 after solving, README Results)"""
+    from 93 to -100 after solving). On Pendulum it raised "stays solved" from 3 / 5 to 4 / 5
+    seeds, with and without the hyperparameter penalty (README, Results)"""
     incumbent_horizon: int | None = None
     """imagined steps of the incumbent check (None: ``horizon``). Longer than H, it judges the
-    two policies on more of the episode than the fitness sees"""
+    two policies on more of the episode than the fitness sees (Pendulum: 200, its episode)"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
@@ -205,7 +206,12 @@ _BULLET: dict[str, Any] = {
 }
 THESIS_CONFIGS: dict[str, BPSConfig] = {
     "Pendulum-v1": BPSConfig(
-        env_id="Pendulum-v1", horizon=35, particles=30, features=50, reward_features=150
+        env_id="Pendulum-v1",
+        horizon=35,
+        particles=30,
+        features=50,
+        reward_features=150,
+        incumbent_horizon=200,  # the episode length: the check sees past the 35 steps
     ),
     "MountainCarContinuous-v0": BPSConfig(
         env_id="MountainCarContinuous-v0",
