@@ -420,7 +420,11 @@ class BayesPolicySearchAgent:
         x0 = self.policy.get_flat().detach().cpu().numpy()
         result = self.cmaes.optimize(fitness, x0, callback=on_generation)
         theta = torch.as_tensor(result.theta, dtype=torch.float64)
-        if c.keep_incumbent:
+        # the incumbent is the policy of the last policy episode: before the first one the
+        # policy is its random initialisation, which no evidence chose, so there is no check
+        # (on MountainCar, where imagined returns are mostly reward-model noise, a check
+        # against it kept the do-nothing start twice over candidates that scored 93 for real)
+        if c.keep_incumbent and self.num_episodes > c.random_episodes:
             theta, check = self.incumbent_check(torch.as_tensor(x0), theta, engine)
             scalars.update(check)
         self.policy.set_flat(theta)

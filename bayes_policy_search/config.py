@@ -109,10 +109,10 @@ class BPSConfig:
     keep_incumbent: bool = True
     """after CMA-ES, re-evaluate its choice and the previous epoch's policy on fresh common
     random numbers (``eval_particles`` particles, ``incumbent_horizon`` steps) under the newly
-    fitted models and keep the better one. Not in the thesis: Algorithm 2 always takes the new
-    policy, and a restart at sigma0 = 2 can end an epoch worse than it began (MountainCar fell
-    from 93 to -100 after solving). On Pendulum it raised "stays solved" from 3 / 5 to 4 / 5
-    seeds, with and without the hyperparameter penalty (README, Results)"""
+    fitted models and keep the better one; from the second policy search on (the first has
+    only the random initial policy to compare with). Not in the thesis: Algorithm 2 always
+    takes the new policy, and a restart at sigma0 = 2 can end an epoch worse than it began
+    (MountainCar fell from 93 to -100 after solving). Measured effects in README, Results"""
     incumbent_horizon: int | None = None
     """imagined steps of the incumbent check (None: ``horizon``). Longer than H, it judges the
     two policies on more of the episode than the fitness sees (Pendulum: 200, its episode)"""

@@ -189,7 +189,7 @@ def tiny_train_cmd(logdir, episodes=2, generations=2, *extra):
 
 
 def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
-    cmd = tiny_train_cmd(tmp_path, 2, 2, "--keep-incumbent", "--incumbent-horizon", "6")
+    cmd = tiny_train_cmd(tmp_path, 3, 2, "--keep-incumbent", "--incumbent-horizon", "6")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     (run_dir,) = list(tmp_path.iterdir())
@@ -211,7 +211,8 @@ def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
         "cmaes/kept_incumbent",
     ):
         assert tag in tags, tags
-    assert [e.step for e in acc.Scalars("eval/mean_return")] == [1, 2]
+    assert [e.step for e in acc.Scalars("eval/mean_return")] == [1, 2, 3]
+    assert [e.step for e in acc.Scalars("cmaes/kept_incumbent")] == [3]
 
 
 def test_train_script_bad_env_message(tmp_path):
@@ -276,8 +277,11 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     assert scalars["cmaes/incumbent_return"] > scalars["cmaes/candidate_return"]
     taken, scalars = agent.incumbent_check(worse, better)
     assert torch.equal(taken, better) and scalars["cmaes/kept_incumbent"] == 0.0
-    # and inside learn: the chosen policy is the logged winner
+    # inside learn: no check in the first policy search (its incumbent would be the random
+    # initial policy), then the chosen policy is the logged winner
     agent.learn(2)
+    assert "cmaes/kept_incumbent" not in agent.history[-1]
+    agent.learn(3)
     h = agent.history[-1]
     assert {"cmaes/incumbent_return", "cmaes/candidate_return"} <= set(h)
     assert h["cmaes/kept_incumbent"] == float(
