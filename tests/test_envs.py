@@ -184,6 +184,31 @@ def test_shaped_inverted_pendulum_reward(env_factory: Callable[..., gymnasium.En
     assert min(rewards) < math.cos(0.2)  # some steps reached the termination angle
 
 
+def test_inverted_pendulum_terminal_matches_env(env_factory: Callable[..., gymnasium.Env]) -> None:
+    env_id = "InvertedPendulumBulletEnv-v0"
+    env = env_factory(env_id)
+    robot = env.unwrapped.robot
+    rng = np.random.default_rng(4)
+    obs, _ = env.reset(seed=4)
+    s_list, a_list, sn_list, term_list, theta = [], [], [], [], []
+    for _ in range(N_TRANSITIONS):
+        a = rng.uniform(-1.0, 1.0, size=1).astype(np.float32)
+        obs_next, _, terminated, truncated, _ = env.step(a)
+        s_list.append(obs)
+        a_list.append(a)
+        sn_list.append(obs_next)
+        term_list.append(terminated)
+        theta.append(robot.j1.current_position()[0])
+        obs = env.reset()[0] if terminated or truncated else obs_next
+    s, a, s_next = (np.array(v, dtype=np.float64) for v in (s_list, a_list, sn_list))
+    term = np.array(term_list)
+    assert term.sum() >= 10 and (~term).sum() >= 100
+    fn = get_env_spec(env_id).terminal_fn
+    t_fn = fn(*(torch.as_tensor(v) for v in (s, a, s_next))).numpy()
+    near = np.abs(np.abs(np.array(theta)) - 0.2) < 1e-6  # float32 observation vs float64 angle
+    np.testing.assert_array_equal(t_fn[~near], term[~near])
+
+
 def test_check_env_passes_for_shaped_wrapper(env_factory: Callable[..., gymnasium.Env]) -> None:
     env = ShapedRewardWrapper(env_factory("InvertedPendulumBulletEnv-v0"))
     with warnings.catch_warnings(record=True) as caught:

@@ -74,6 +74,7 @@ _KNOWN_SPECS: dict[str, EnvSpec] = {
             rewards.inverted_pendulum_start_states,
             reward_inputs="sas",
             shaped=True,
+            terminal_fn=rewards.inverted_pendulum_terminal,
         ),
         # Not a thesis task; its true reward is the same cos(pole angle).
         EnvSpec(

@@ -150,6 +150,18 @@ def cos_pole_angle_reward(s: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
     return s_next[..., 2]
 
 
+BULLET_POLE_LIMIT = 0.2  # the balance task terminates at |th| > 0.2 (gym_pendulum_envs.py)
+
+
+def inverted_pendulum_terminal(s: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
+    """InvertedPendulumBulletEnv-v0 ``terminated``, |th| > 0.2 after the step: (...,) bool.
+
+    The env tests its internal float64 angle; from the float32 observation this agrees except
+    within about 1e-7 of the limit."""
+    _check_last_dim("s_next", s_next, 5, "InvertedPendulumBulletEnv-v0")
+    return torch.atan2(s_next[..., 3], s_next[..., 2]).abs() > BULLET_POLE_LIMIT
+
+
 def _single_pole_start(P: int, generator: torch.Generator, offset: float, env_id: str) -> Tensor:
     th = offset + _uniform(P, 1, -BULLET_START_ANGLE, BULLET_START_ANGLE, generator, env_id)
     zero = torch.zeros_like(th)
