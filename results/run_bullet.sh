@@ -8,3 +8,6 @@ export OMP_NUM_THREADS=1 PYTHONWARNINGS=ignore PYTHONPATH="$PWD"
 PY=${PY:-.venv/bin/python}
 $PY scripts/check_targets.py --env InvertedPendulumBulletEnv-v0 --threshold 900 --episodes 5 \
     --seeds 0 1 2 --out results/invertedpendulum_bullet.jsonl
+# the same with imagined particles ending where the real episode would (|theta| > 0.2)
+$PY scripts/check_targets.py --env InvertedPendulumBulletEnv-v0 --threshold 900 --episodes 5 \
+    --seeds 0 1 2 --set imagined_termination=true --out results/invertedpendulum_bullet_termination.jsonl
