@@ -223,10 +223,16 @@ THESIS_CONFIGS: dict[str, BPSConfig] = {
         reward_inputs="sas",
         reward_prior=RewardPrior(),
     ),
-    # thesis 4.2: shared-covariance dynamics; D is not stated there, 100 is our choice. These
-    # two tasks are configured but their learning has not been checked yet.
+    # thesis 4.2: shared-covariance dynamics; D is not stated there, 100 is our choice. Only
+    # InvertedPendulum has had a learning check (3 seeds, README).
+    # Imagined particles end where the real episode would (|theta| > 0.2): not in the thesis,
+    # whose rollouts never end; with it all 3 seeds we ran did better at every episode
+    # (README, Results). The shaped reward (thesis 4.2) stays.
     "InvertedPendulumBulletEnv-v0": BPSConfig(
-        env_id="InvertedPendulumBulletEnv-v0", reward_inputs="sas", **_BULLET
+        env_id="InvertedPendulumBulletEnv-v0",
+        reward_inputs="sas",
+        imagined_termination=True,
+        **_BULLET,
     ),
     "InvertedDoublePendulumBulletEnv-v0": BPSConfig(
         env_id="InvertedDoublePendulumBulletEnv-v0", reward_inputs="sa", **_BULLET
