@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -163,6 +164,9 @@ class BPSConfig:
                 f"incumbent_horizon must be an integer >= 1 or None, "
                 f"received {self.incumbent_horizon!r}"
             )
+        for name, v in (("max_lengthscale", self.max_lengthscale), ("max_snr", self.max_snr)):
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 1):
+                raise ValueError(f"{name} must be a finite number > 1 or None, received {v!r}")
         if self.belief_dim is not None and self.belief_dim < 1:
             raise ValueError(f"belief_dim must be >= 1 or None, received {self.belief_dim}")
         if not self.hidden or any(h < 1 for h in self.hidden):

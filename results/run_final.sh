@@ -11,3 +11,7 @@ $PY scripts/check_targets.py --env Pendulum-v1 --threshold -200 --episodes 8 --s
     --out results/pendulum_final.jsonl
 $PY scripts/check_targets.py --env MountainCarContinuous-v0 --threshold 90 --episodes 8 \
     --seeds 0 1 2 3 4 --out results/mountaincar_final.jsonl
+# Pendulum seeds 5-9, appended to the same file; run at the same commit as a separate script
+# (run_final_more_seeds.sh, folded in here afterwards; log in run_final_more_seeds.log)
+$PY scripts/check_targets.py --env Pendulum-v1 --threshold -200 --episodes 8 --seeds 5 6 7 8 9 \
+    --out results/pendulum_final.jsonl

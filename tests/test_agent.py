@@ -108,6 +108,8 @@ def test_bad_env(env, config, match):
         ("gamma", 1.5),
         ("reward", "magic"),
         ("random_episodes", 9),
+        ("max_snr", 0.5),
+        ("max_lengthscale", float("nan")),
     ],
 )
 def test_bad_config_values(field, value):

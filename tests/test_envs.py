@@ -132,32 +132,45 @@ def test_mountain_car_reward_matches_env(env_factory: Callable[..., gymnasium.En
     np.testing.assert_array_equal(t_fn.numpy(), term)
 
 
+def _random_transitions(env, seed, action_high, before=None, after=None):
+    """N_TRANSITIONS steps with uniform random actions (reset on episode end): arrays of s, a,
+    s_next, r, terminated, and of ``before()`` / ``after()`` probed around each step."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    rows = {k: [] for k in ("s", "a", "s_next", "r", "term", "before", "after")}
+    for _ in range(N_TRANSITIONS):
+        if before is not None:
+            rows["before"].append(before(obs))
+        a = rng.uniform(-action_high, action_high, size=1).astype(np.float32)
+        obs_next, r, terminated, truncated, _ = env.step(a)
+        if after is not None:
+            rows["after"].append(after())
+        for k, v in (("s", obs), ("a", a), ("s_next", obs_next), ("r", r), ("term", terminated)):
+            rows[k].append(v)
+        obs = env.reset()[0] if terminated or truncated else obs_next
+    out = {k: np.array(v, dtype=np.float64) for k, v in rows.items() if k != "term"}
+    out["term"] = np.array(rows["term"], dtype=bool)
+    return out
+
+
 def test_inverted_double_pendulum_reward_matches_env(
     env_factory: Callable[..., gymnasium.Env],
 ) -> None:
     env_id = "InvertedDoublePendulumBulletEnv-v0"
     env = env_factory(env_id)
     robot = env.unwrapped.robot
-    rng = np.random.default_rng(2)
-    obs, _ = env.reset(seed=2)
-    s_exact, s_obs, a_list, sn_list, r_list = [], [], [], [], []
-    for _ in range(N_TRANSITIONS):
+
+    def exact_state(obs):  # the simulator's pre-step state, float64
         x, vx = robot.slider.current_position()
         th, thdot = robot.j1.current_position()
         g, gdot = robot.j2.current_position()
-        state = [x, vx, obs[2], np.cos(th), np.sin(th), thdot, np.cos(g), np.sin(g), gdot]
-        a = rng.uniform(-2.0, 2.0, size=1).astype(np.float32)
-        obs_next, r, terminated, truncated, _ = env.step(a)
-        s_exact.append(state)
-        s_obs.append(obs)
-        a_list.append(a)
-        sn_list.append(obs_next)
-        r_list.append(r)
-        obs = env.reset()[0] if terminated or truncated else obs_next
-    a, s_next, r_env = np.array(a_list, dtype=np.float64), np.array(sn_list), np.array(r_list)
-    r_exact = _reward(env_id, np.array(s_exact), a, s_next)
+        return [x, vx, obs[2], np.cos(th), np.sin(th), thdot, np.cos(g), np.sin(g), gdot]
+
+    d = _random_transitions(env, 2, 2.0, before=exact_state)
+    a, s_next, r_env = d["a"], d["s_next"], d["r"]
+    r_exact = _reward(env_id, d["before"], a, s_next)
     np.testing.assert_allclose(r_exact, r_env, rtol=0, atol=1e-10)
-    r_obs = _reward(env_id, np.array(s_obs), a, s_next)
+    r_obs = _reward(env_id, d["s"], a, s_next)
     np.testing.assert_allclose(r_obs, r_env, rtol=0, atol=1e-5)
     assert r_env.std() > 0.1  # the episodes covered more than the upright pose
 
@@ -188,24 +201,12 @@ def test_inverted_pendulum_terminal_matches_env(env_factory: Callable[..., gymna
     env_id = "InvertedPendulumBulletEnv-v0"
     env = env_factory(env_id)
     robot = env.unwrapped.robot
-    rng = np.random.default_rng(4)
-    obs, _ = env.reset(seed=4)
-    s_list, a_list, sn_list, term_list, theta = [], [], [], [], []
-    for _ in range(N_TRANSITIONS):
-        a = rng.uniform(-1.0, 1.0, size=1).astype(np.float32)
-        obs_next, _, terminated, truncated, _ = env.step(a)
-        s_list.append(obs)
-        a_list.append(a)
-        sn_list.append(obs_next)
-        term_list.append(terminated)
-        theta.append(robot.j1.current_position()[0])
-        obs = env.reset()[0] if terminated or truncated else obs_next
-    s, a, s_next = (np.array(v, dtype=np.float64) for v in (s_list, a_list, sn_list))
-    term = np.array(term_list)
+    d = _random_transitions(env, 4, 1.0, after=lambda: robot.j1.current_position()[0])
+    term, theta = d["term"], d["after"]
     assert term.sum() >= 10 and (~term).sum() >= 100
     fn = get_env_spec(env_id).terminal_fn
-    t_fn = fn(*(torch.as_tensor(v) for v in (s, a, s_next))).numpy()
-    near = np.abs(np.abs(np.array(theta)) - 0.2) < 1e-6  # float32 observation vs float64 angle
+    t_fn = fn(*(torch.as_tensor(d[k]) for k in ("s", "a", "s_next"))).numpy()
+    near = np.abs(np.abs(theta) - 0.2) < 1e-6  # float32 observation vs float64 angle
     np.testing.assert_array_equal(t_fn[~near], term[~near])
 
 
