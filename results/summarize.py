@@ -15,6 +15,11 @@ for path in sorted(Path(__file__).parent.glob("*.jsonl")):
         groups.setdefault(json.dumps(r.get("overrides", {}), sort_keys=True), []).append(r)
     for overrides, runs in groups.items():
         env = runs[0]["env"]
+        if env not in RULES:  # no target in the issues (InvertedPendulum): list the curves
+            for r in runs:
+                ev = [round(e["eval/mean_return"]) for e in r["episodes"]]
+                print(f"{path.name:45s} {env:26s} {overrides:60s} seed {r['seed']}: {ev}")
+            continue
         thr, within = RULES[env]
         reach = stays = 0
         for r in runs:
