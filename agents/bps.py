@@ -15,6 +15,7 @@ common to all candidates of that generation, so the policy cannot overfit 30 fix
 from __future__ import annotations
 
 import functools
+import inspect
 import math
 import os
 import time
@@ -350,8 +351,23 @@ class BayesPolicySearchAgent:
         return out
 
     def policy_input_normalization(self, obs: Tensor) -> None:
-        if hasattr(self.policy, "set_input_normalization"):
-            self.policy.set_input_normalization(obs.mean(0), obs.std(0))
+        """Normalise the policy's state input with the statistics of all observed states.
+
+        Once a policy episode has run, the policy keeps its input-output map through the new
+        statistics (``keep_function``, where the policy's ``set_input_normalization`` takes
+        it): otherwise each refit would silently change the policy that CMA-ES warm-starts from
+        and the incumbent check defends (Pendulum's cos-theta mean moves by most of a standard
+        deviation once the pole spends an episode upright). Before that, the initial random
+        weights are meant for standardised inputs and the statistics are simply set.
+        """
+        fn = getattr(self.policy, "set_input_normalization", None)
+        if fn is None:
+            return
+        ran = self.num_episodes > self.config.random_episodes
+        if ran and "keep_function" in inspect.signature(fn).parameters:
+            fn(obs.mean(0), obs.std(0), keep_function=True)
+        else:
+            fn(obs.mean(0), obs.std(0))
 
     def rollout_engine(self, horizon: int | None = None) -> RolloutEngine:
         """The batched rollout engine on the current models (``horizon`` None: config's H)."""

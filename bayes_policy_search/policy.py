@@ -179,12 +179,22 @@ class MLPPolicy(nn.Module):
             out.append((w_start, b_start, off, n_in, n_out))
         return out
 
-    def set_input_normalization(self, mean: Tensor | np.ndarray, std: Tensor | np.ndarray) -> None:
+    def set_input_normalization(
+        self, mean: Tensor | np.ndarray, std: Tensor | np.ndarray, keep_function: bool = False
+    ) -> None:
         """Set the state normalisation ``(s - mean) / std``; ``std`` is floored at 1e-8.
+
+        With ``keep_function`` the first layer's state columns and bias are re-expressed for the
+        new normalisation, so the policy computes the same actions as before (up to rounding):
+        with ``x = (s - m) / d`` and ``x' = (s - m') / d'``, ``W x + b = W' x' + b'`` for
+        ``W' = W diag(d' / d)`` and ``b' = b + W (m' - m) / d``. The agent uses it when it
+        refits on more data, so that CMA-ES warm-starts from, and the incumbent check compares,
+        the policy that actually ran (a plain reset would silently change it).
 
         Args:
             mean: (S,) state mean, e.g. of the data set.
             std: (S,) state standard deviation.
+            keep_function: keep the input-output map; False only replaces the statistics.
         """
         tensors = []
         for name, value in (("mean", mean), ("std", std)):
@@ -197,8 +207,15 @@ class MLPPolicy(nn.Module):
             if not torch.isfinite(t).all():
                 raise ValueError(f"{name}: expected finite values, got {t.tolist()}")
             tensors.append(t.to(dtype=self.state_mean.dtype, device=self.state_mean.device))
-        self.state_mean.copy_(tensors[0])
-        self.state_std.copy_(tensors[1].clamp_min(_STD_EPS))
+        new_mean, new_std = tensors[0], tensors[1].clamp_min(_STD_EPS)
+        if keep_function:
+            S = self.state_dim
+            with torch.no_grad():
+                w, b = self.weights[0], self.biases[0]
+                b.add_(w[:, :S] @ ((new_mean - self.state_mean) / self.state_std))
+                w[:, :S].mul_(new_std / self.state_std)
+        self.state_mean.copy_(new_mean)
+        self.state_std.copy_(new_std)
 
     def get_flat(self) -> Tensor:
         """All weights and biases as a detached (n,) tensor, in the layout of the class doc."""

@@ -256,6 +256,20 @@ def test_visited_starts_mix_reset_draws_with_states_of_policy_episodes():
         tiny(visited_starts=1.5)
 
 
+def test_refit_keeps_the_policy_that_ran():
+    """After a policy episode the refit's new input statistics must not change the policy
+    (CMA-ES warm-starts from it and the incumbent check defends it)."""
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=5)
+    agent.learn(2)  # random episode, then one policy episode
+    s = torch.as_tensor(np.random.RandomState(2).uniform(-1, 1, size=(9, 3)))
+    e = torch.zeros(9, agent.belief_dim, dtype=torch.float64)
+    before = agent.policy(s, e)
+    mean_before = agent.policy.state_mean.clone()
+    agent.fit_models()
+    assert not torch.equal(agent.policy.state_mean, mean_before)  # the statistics moved
+    torch.testing.assert_close(agent.policy(s, e), before, rtol=0, atol=1e-12)
+
+
 def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     config = tiny(
         reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30

@@ -113,6 +113,37 @@ def test_actions_within_bounds_for_huge_weights():
     assert torch.isfinite(out).all()
 
 
+@pytest.mark.parametrize("belief_dim", [0, K])
+def test_renormalization_keeps_the_function(belief_dim: int):
+    pol = make_policy(belief_dim=belief_dim, hidden=(8, 6))
+    pol.set_input_normalization(torch.tensor([0.1, -0.2, 0.3]), torch.tensor([0.5, 2.0, 0.07]))
+    s = randn(4, 6, S, seed=7) * 3
+    e = randn(4, 6, belief_dim, seed=8) if belief_dim else None
+    before = pol(s, e)
+    thetas = randn(3, pol.num_params, seed=9)
+    # the slow, obvious version of the re-expressed weights: each candidate through set_flat
+    pop_before = pol.population_forward(thetas, s[:3], e[:3] if belief_dim else None)
+    new_mean, new_std = torch.tensor([-1.0, 0.4, 2.0]), torch.tensor([0.2, 5.0, 1.5])
+    pol.set_input_normalization(new_mean, new_std, keep_function=True)
+    assert torch.equal(pol.state_mean, new_mean) and torch.equal(pol.state_std, new_std)
+    torch.testing.assert_close(pol(s, e), before, rtol=0, atol=1e-12)
+    # a plain reset changes the actions: the premise that keep_function matters
+    plain = make_policy(belief_dim=belief_dim, hidden=(8, 6))
+    plain.set_input_normalization(torch.tensor([0.1, -0.2, 0.3]), torch.tensor([0.5, 2.0, 0.07]))
+    plain.set_input_normalization(new_mean, new_std)
+    assert (plain(s, e) - before).abs().max() > 0.1
+    # population weights re-expressed one candidate at a time give the same map as well
+    moved = []
+    for theta in thetas:
+        p = make_policy(belief_dim=belief_dim, hidden=(8, 6))
+        p.set_input_normalization(torch.tensor([0.1, -0.2, 0.3]), torch.tensor([0.5, 2.0, 0.07]))
+        p.set_flat(theta)
+        p.set_input_normalization(new_mean, new_std, keep_function=True)
+        moved.append(p.get_flat())
+    pop_after = pol.population_forward(torch.stack(moved), s[:3], e[:3] if belief_dim else None)
+    torch.testing.assert_close(pop_after, pop_before, rtol=0, atol=1e-12)
+
+
 def test_input_normalization_used():
     pol = make_policy()
     s = randn(5, S)
