@@ -436,6 +436,16 @@ class BayesPolicySearchAgent:
         x0 = self.policy.get_flat().detach().cpu().numpy()
         result = self.cmaes.optimize(fitness, x0, callback=on_generation)
         theta = torch.as_tensor(result.theta, dtype=torch.float64)
+        restarts = []
+        for _ in range(c.restarts):
+            x_fresh = self.cmaes.random_start(x0.shape[0])
+            r = self.cmaes.optimize(fitness, x_fresh, callback=on_generation)
+            restarts.append(torch.as_tensor(r.theta, dtype=torch.float64))
+            if r.best_fitness > result.best_fitness:
+                result = r  # the logged cmaes/* fitness scalars follow the best search
+        if restarts:
+            theta, check = self.select_restart(theta, restarts, engine)
+            scalars.update(check)
         # the incumbent is the policy of the last policy episode: before the first one the
         # policy is its random initialisation, which no evidence chose, so there is no check
         # (on MountainCar, where imagined returns are mostly reward-model noise, a check
@@ -475,14 +485,7 @@ class BayesPolicySearchAgent:
         ones CMA-ES selected on, so neither score carries the optimiser's selection bias. Ties go
         to the candidate. Returns the chosen vector and the logged ``cmaes/*`` scalars.
         """
-        c = self.config
-        horizon = c.incumbent_horizon or c.horizon
-        if engine is None or engine.horizon != horizon:
-            engine = self.rollout_engine(horizon)
-        s0 = self.sample_start_states(c.eval_particles)
-        noise = engine.draw_noise(c.eval_particles, self.rollout_generator)
-        thetas = torch.stack([incumbent, candidate]).to(self.device, torch.float64)
-        inc_ret, cand_ret = engine.evaluate(thetas, s0, noise).returns.tolist()
+        inc_ret, cand_ret = self._judge([incumbent, candidate], engine)
         keep = inc_ret > cand_ret or not math.isfinite(cand_ret)
         scalars = {
             "cmaes/incumbent_return": inc_ret,
@@ -490,6 +493,35 @@ class BayesPolicySearchAgent:
             "cmaes/kept_incumbent": float(keep),
         }
         return (incumbent if keep else candidate).to(torch.float64), scalars
+
+    def select_restart(
+        self, warm: Tensor, restarts: list[Tensor], engine: RolloutEngine | None = None
+    ) -> tuple[Tensor, dict[str, float]]:
+        """The best of the warm-started search's result and the restarts' (``config.restarts``)
+        under the current models, judged like :meth:`incumbent_check` (fresh common random
+        numbers, ``eval_particles`` particles, ``incumbent_horizon`` steps). Ties go to the
+        warm-started one. Returns the chosen vector and the logged ``cmaes/*`` scalars."""
+        rets = self._judge([warm, *restarts], engine)
+        finite = [r if math.isfinite(r) else -math.inf for r in rets]
+        i = max(range(len(finite)), key=lambda k: (finite[k], -k))
+        scalars = {
+            "cmaes/warm_search_return": rets[0],
+            "cmaes/best_restart_return": max(finite[1:]),
+            "cmaes/took_restart": float(i > 0),
+        }
+        return ([warm, *restarts][i]).to(torch.float64), scalars
+
+    def _judge(self, thetas: list[Tensor], engine: RolloutEngine | None) -> list[float]:
+        """Imagined returns of flat policies on one fresh draw of start states and noise
+        (``eval_particles`` particles, ``incumbent_horizon`` steps)."""
+        c = self.config
+        horizon = c.incumbent_horizon or c.horizon
+        if engine is None or engine.horizon != horizon:
+            engine = self.rollout_engine(horizon)
+        s0 = self.sample_start_states(c.eval_particles)
+        noise = engine.draw_noise(c.eval_particles, self.rollout_generator)
+        stacked = torch.stack([torch.as_tensor(t) for t in thetas]).to(self.device, torch.float64)
+        return engine.evaluate(stacked, s0, noise).returns.tolist()
 
     def _model_error(self, ep: Episode) -> dict[str, float]:
         """One-step error of the fitted models on the new episode, before it is added."""

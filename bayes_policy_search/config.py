@@ -117,6 +117,14 @@ class BPSConfig:
     incumbent_horizon: int | None = None
     """imagined steps of the incumbent check (None: ``horizon``). Longer than H, it judges the
     two policies on more of the episode than the fitness sees (Pendulum: 200, its episode)"""
+    restarts: int = 0
+    """extra CMA-ES searches per epoch, each from fresh N(0, 1) weights (CMAESTrainer.
+    random_start), besides the one warm-started from the previous policy; the searches'
+    results (and the incumbent, with ``keep_incumbent``) are then judged like the incumbent
+    check and the best is kept. Not in the thesis (one warm-started search per epoch). Each
+    costs a full ``cmaes.generations`` budget. Why: one search can settle in a basin whose
+    policies all fail after the H imagined steps (results/oneoff/
+    pendulum_snapshot_selection.py), and a warm start keeps it there"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
@@ -164,6 +172,8 @@ class BPSConfig:
                 f"incumbent_horizon must be an integer >= 1 or None, "
                 f"received {self.incumbent_horizon!r}"
             )
+        if not isinstance(self.restarts, int) or self.restarts < 0:
+            raise ValueError(f"restarts must be an integer >= 0, received {self.restarts!r}")
         for name, v in (("max_lengthscale", self.max_lengthscale), ("max_snr", self.max_snr)):
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 1):
                 raise ValueError(f"{name} must be a finite number > 1 or None, received {v!r}")

@@ -91,6 +91,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         type=int,
         help="imagined steps of that check (default: the env's config, else --horizon)",
     )
+    p.add_argument(
+        "--restarts",
+        type=int,
+        help="extra CMA-ES searches per epoch from fresh weights, the best judged like the "
+        "incumbent (default: the env's config)",
+    )
     p.add_argument("--eval-episodes", type=int, help="evaluation episodes after each episode")
     p.add_argument("--quiet", action="store_true", help="no console progress")
     p.add_argument(
@@ -115,6 +121,7 @@ def build_config(args: argparse.Namespace):
         "imagined_termination": True if args.imagined_termination else None,
         "keep_incumbent": args.keep_incumbent,
         "incumbent_horizon": args.incumbent_horizon,
+        "restarts": args.restarts,
         "eval_episodes": args.eval_episodes,
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}

@@ -191,12 +191,15 @@ def tiny_train_cmd(logdir, episodes=2, generations=2, *extra):
 
 
 def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
-    cmd = tiny_train_cmd(tmp_path, 3, 2, "--keep-incumbent", "--incumbent-horizon", "6")
+    cmd = tiny_train_cmd(
+        tmp_path, 3, 2, "--keep-incumbent", "--incumbent-horizon", "6", "--restarts", "1"
+    )
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     (run_dir,) = list(tmp_path.iterdir())
     config = json.loads((run_dir / "config.json").read_text())
     assert config["horizon"] == 4 and config["keep_incumbent"] and config["incumbent_horizon"] == 6
+    assert config["restarts"] == 1
     assert (run_dir / "agent.pt").is_file()
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -293,6 +296,12 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     assert scalars["cmaes/incumbent_return"] > scalars["cmaes/candidate_return"]
     taken, scalars = agent.incumbent_check(worse, better)
     assert torch.equal(taken, better) and scalars["cmaes/kept_incumbent"] == 0.0
+    # restarts are judged the same way: the better one wins from either side
+    chosen, scalars = agent.select_restart(worse, [still.clone().fill_(0.3), better])
+    assert torch.equal(chosen, better) and scalars["cmaes/took_restart"] == 1.0
+    chosen, scalars = agent.select_restart(better, [worse])
+    assert torch.equal(chosen, better) and scalars["cmaes/took_restart"] == 0.0
+    assert scalars["cmaes/warm_search_return"] > scalars["cmaes/best_restart_return"]
     # inside learn: no check in the first policy search (its incumbent would be the random
     # initial policy), then the chosen policy is the logged winner
     agent.learn(2)
@@ -305,6 +314,16 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     )
     with pytest.raises(ValueError, match="incumbent_horizon"):
         tiny(incumbent_horizon=0)
+    with pytest.raises(ValueError, match="restarts"):
+        tiny(restarts=-1)
+    # inside learn, with one restart: the kept policy is the logged winner of the restart check
+    agent = BayesPolicySearchAgent(
+        "Pendulum-v1", tiny(reward="known", keep_incumbent=False, restarts=1), seed=1
+    )
+    agent.learn(2)
+    h = agent.history[-1]
+    took = h["cmaes/best_restart_return"] > h["cmaes/warm_search_return"]
+    assert h["cmaes/took_restart"] == float(took)
 
 
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0"])

@@ -61,6 +61,10 @@ class CMAESResult:
     history: list[dict[str, Any]] = field(default_factory=list)
     """Per generation: ``generation`` (0-based within the call), ``best`` and ``mean`` of the
     finite fitness values, ``sigma`` after the update, ``n_nonfinite`` candidates."""
+    means: list[np.ndarray] = field(default_factory=list)
+    """Per generation, the (n,) distribution mean after its update (``means[-1]`` is
+    ``es.mean`` at the end; ``theta`` for ``report="mean"`` is cma's ``xfavorite``, the same
+    vector for the default, non-noise-handling options)."""
 
 
 # cma's termination criteria, all switched off: the budget loop in ``optimize`` decides, and a
@@ -164,6 +168,7 @@ class CMAESTrainer:
         es = cma.CMAEvolutionStrategy(x0, cfg.sigma0, self._options())
 
         history: list[dict[str, Any]] = []
+        means: list[np.ndarray] = []
         best_theta = x0.copy()
         best_fitness = -math.inf
         for gen in range(cfg.generations):
@@ -201,6 +206,7 @@ class CMAESTrainer:
                 "n_nonfinite": n_nonfinite,
             }
             history.append(entry)
+            means.append(np.array(es.mean, dtype=np.float64))
             if callback is not None:
                 callback(dict(entry))
 
@@ -209,8 +215,17 @@ class CMAESTrainer:
         else:
             theta = best_theta.copy()
         return CMAESResult(
-            theta=theta, best_theta=best_theta, best_fitness=best_fitness, history=history
+            theta=theta,
+            best_theta=best_theta,
+            best_fitness=best_fitness,
+            history=history,
+            means=means,
         )
+
+    def random_start(self, n: int, std: float = 1.0) -> np.ndarray:
+        """(n,) i.i.d. ``N(0, std^2)`` draws from the trainer's RNG: a fresh start for a
+        restart (the seed code started CMA-ES from N(0, 1) weights)."""
+        return std * self._rng.randn(int(n))
 
     @staticmethod
     def _evaluate(

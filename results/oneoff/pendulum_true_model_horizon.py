@@ -31,19 +31,25 @@ def step(s, a):
     return torch.stack([torch.cos(newth), torch.sin(newth), newthdot], -1)
 
 
-def rollout(policy, thetas, s0, H, gamma):
+def rollout(policy, thetas, s0, H, gamma, tail=0):
+    """Mean discounted H-step return; ``tail`` > 0 adds the last reward as if it were earned
+    for ``tail`` more steps (a terminal value, not in the thesis)."""
     C, P = thetas.shape[0], s0.shape[0]
     s = s0.expand(C, P, 3)
     ret = torch.zeros(C, dtype=torch.float64)
     for t in range(H):
         a = policy.population_forward(thetas, s)
         s2 = step(s, a)
-        ret += gamma**t * pendulum_reward(s, a, s2).mean(-1)
+        r = pendulum_reward(s, a, s2).mean(-1)
+        ret += gamma**t * r
         s = s2
+    if tail:
+        r_last = pendulum_reward(s, policy.population_forward(thetas, s), s).mean(-1)
+        ret += gamma**H * r_last * (1 - gamma**tail) / (1 - gamma)
     return ret
 
 
-def main(horizons, seeds, epochs=3, P=30, generations=60):
+def main(horizons, seeds, epochs=3, P=30, generations=60, tail=0):
     g_eval = torch.Generator().manual_seed(12345)
     s_eval = pendulum_start_states(100, g_eval)
     print("| H | seed | " + " | ".join(f"after epoch {e + 1}" for e in range(epochs)) + " |")
@@ -61,7 +67,7 @@ def main(horizons, seeds, epochs=3, P=30, generations=60):
 
                 def fitness(thetas):
                     s0 = pendulum_start_states(P, g)
-                    return rollout(policy, thetas, s0, H, 0.995)
+                    return rollout(policy, thetas, s0, H, 0.995, tail)
 
                 theta = trainer.optimize(fitness, theta).theta
                 real = rollout(policy, torch.from_numpy(theta)[None], s_eval, 200, 1.0).item()
@@ -78,4 +84,5 @@ def main(horizons, seeds, epochs=3, P=30, generations=60):
 
 if __name__ == "__main__":
     hs = [int(h) for h in sys.argv[1].split(",")] if len(sys.argv) > 1 else [35, 50, 70, 100]
-    main(hs, seeds=range(10))
+    tail = int(sys.argv[2]) if len(sys.argv) > 2 else 0
+    main(hs, seeds=range(10), tail=tail)
