@@ -226,6 +226,9 @@ THESIS_CONFIGS: dict[str, BPSConfig] = {
         features=50,
         reward_features=150,
         incumbent_horizon=200,  # the episode length: the check sees past the 35 steps
+        # one restart per epoch: 10 seeds reach -200 within 4 episodes in 9 (6 without) and
+        # stay there in 8 (5 without); README, Results
+        restarts=1,
     ),
     "MountainCarContinuous-v0": BPSConfig(
         env_id="MountainCarContinuous-v0",

@@ -11,3 +11,6 @@ $PY scripts/check_targets.py --env Pendulum-v1 --threshold -200 --episodes 8 --s
     --out results/pendulum_restarts.jsonl --set restarts=1
 $PY scripts/check_targets.py --env Pendulum-v1 --threshold -200 --episodes 8 --seeds 5 6 7 8 9 \
     --out results/pendulum_restarts.jsonl --set restarts=1
+# MountainCar, same setting (its default stays restarts=0 unless this says otherwise)
+$PY scripts/check_targets.py --env MountainCarContinuous-v0 --threshold 90 --episodes 8 \
+    --seeds 0 1 2 3 4 --out results/mountaincar_restarts.jsonl --set restarts=1
