@@ -10,6 +10,9 @@
 
 The thesis samples S_0 once (line 2); we draw fresh start states (and noise) every generation,
 common to all candidates of that generation, so the policy cannot overfit 30 fixed starts.
+Line 5, beyond the thesis (each switchable in BPSConfig): ``restarts`` extra searches from
+fresh weights, the best judged on fresh imagined rollouts (``select_restart``), then the
+check against the previous policy (``keep_incumbent``, ``incumbent_check``).
 """
 
 from __future__ import annotations
