@@ -11,3 +11,6 @@ export OMP_NUM_THREADS=1 PYTHONWARNINGS=ignore PYTHONPATH="$PWD"
 PY=${PY:-.venv/bin/python}
 $PY scripts/check_targets.py --env InvertedDoublePendulumBulletEnv-v0 --threshold 9000 \
     --episodes 5 --seeds 0 1 2 --out results/inverteddoublependulum_bullet.jsonl
+# the same for 10 episodes, seeds 0 and 1 (a separate file)
+$PY scripts/check_targets.py --env InvertedDoublePendulumBulletEnv-v0 --threshold 9000 \
+    --episodes 10 --seeds 0 1 --out results/inverteddoublependulum_bullet_10ep.jsonl

@@ -210,6 +210,22 @@ def test_inverted_pendulum_terminal_matches_env(env_factory: Callable[..., gymna
     np.testing.assert_array_equal(t_fn[~near], term[~near])
 
 
+def test_inverted_double_pendulum_terminal_matches_env(
+    env_factory: Callable[..., gymnasium.Env],
+) -> None:
+    env_id = "InvertedDoublePendulumBulletEnv-v0"
+    env = env_factory(env_id)
+    robot = env.unwrapped.robot
+    d = _random_transitions(env, 5, 1.0, after=lambda: robot.pos_y)  # the env's own test value
+    term, pos_y = d["term"], d["after"]
+    assert term.sum() >= 10 and (~term).sum() >= 100
+    fn = get_env_spec(env_id).terminal_fn
+    t_fn = fn(*(torch.as_tensor(d[k]) for k in ("s", "a", "s_next"))).numpy()
+    near = np.abs(pos_y - 0.7) < 1e-5  # float32 observation vs the simulator's float64
+    assert (~near).sum() >= 100
+    np.testing.assert_array_equal(t_fn[~near], term[~near])
+
+
 def test_check_env_passes_for_shaped_wrapper(env_factory: Callable[..., gymnasium.Env]) -> None:
     env = ShapedRewardWrapper(env_factory("InvertedPendulumBulletEnv-v0"))
     with warnings.catch_warnings(record=True) as caught:

@@ -89,6 +89,7 @@ _KNOWN_SPECS: dict[str, EnvSpec] = {
             rewards.inverted_double_pendulum_reward,
             rewards.inverted_double_pendulum_start_states,
             reward_inputs="sa",
+            terminal_fn=rewards.inverted_double_pendulum_terminal,
         ),
     )
 }

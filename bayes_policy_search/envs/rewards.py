@@ -220,6 +220,19 @@ def inverted_double_pendulum_reward(s: Tensor, a: Tensor, s_next: Tensor) -> Ten
     return DOUBLE_POLE_ALIVE_BONUS - dist_penalty
 
 
+DOUBLE_POLE_MIN_HEIGHT = 1.0 - 0.3  # the env ends the episode once pos_y + 0.3 <= 1
+
+
+def inverted_double_pendulum_terminal(s: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
+    """InvertedDoublePendulumBulletEnv-v0 ``terminated``: pole2's centre of mass at or below
+    0.7, judged, like the reward, on the PRE-step state s (see above): (...,) bool.
+
+    From the float32 observation this agrees with the env except within about 1e-6 of 0.7."""
+    _check_last_dim("s", s, 9, "InvertedDoublePendulumBulletEnv-v0")
+    _, pos_y = _double_pole_tip(s[..., 0], s[..., 3], s[..., 4], s[..., 6], s[..., 7])
+    return pos_y <= DOUBLE_POLE_MIN_HEIGHT
+
+
 def inverted_double_pendulum_start_states(P: int, generator: torch.Generator) -> Tensor:
     """P draws of InvertedDoublePendulumBulletEnv-v0's reset observation: (P, 9) float64."""
     env_id = "InvertedDoublePendulumBulletEnv-v0"
