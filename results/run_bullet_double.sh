@@ -11,6 +11,8 @@ export OMP_NUM_THREADS=1 PYTHONWARNINGS=ignore PYTHONPATH="$PWD"
 PY=${PY:-.venv/bin/python}
 $PY scripts/check_targets.py --env InvertedDoublePendulumBulletEnv-v0 --threshold 9000 \
     --episodes 5 --seeds 0 1 2 --out results/inverteddoublependulum_bullet.jsonl
-# the same for 10 episodes, seeds 0 and 1 (a separate file)
+# the same with imagined particles ending where the real episode would (terminal_fn added after
+# the first command had run at 1d9e844)
 $PY scripts/check_targets.py --env InvertedDoublePendulumBulletEnv-v0 --threshold 9000 \
-    --episodes 10 --seeds 0 1 --out results/inverteddoublependulum_bullet_10ep.jsonl
+    --episodes 5 --seeds 0 1 2 --set imagined_termination=true \
+    --out results/inverteddoublependulum_bullet_termination.jsonl
