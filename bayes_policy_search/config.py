@@ -240,8 +240,8 @@ THESIS_CONFIGS: dict[str, BPSConfig] = {
         reward_inputs="sas",
         reward_prior=RewardPrior(),
     ),
-    # thesis 4.2: shared-covariance dynamics; D is not stated there, 100 is our choice. Only
-    # InvertedPendulum has had a learning check (3 seeds, README).
+    # thesis 4.2: shared-covariance dynamics; D is not stated there, 100 is our choice. Both
+    # have had a first learning check (3 seeds x 5 episodes, README).
     # Imagined particles end where the real episode would (|theta| > 0.2): not in the thesis,
     # whose rollouts never end; with it all 3 seeds we ran did better at every episode
     # (README, Results). The shaped reward (thesis 4.2) stays.
@@ -251,8 +251,12 @@ THESIS_CONFIGS: dict[str, BPSConfig] = {
         imagined_termination=True,
         **_BULLET,
     ),
+    # the same termination default: 11 of its 12 policy episodes (3 seeds) did better with it
     "InvertedDoublePendulumBulletEnv-v0": BPSConfig(
-        env_id="InvertedDoublePendulumBulletEnv-v0", reward_inputs="sa", **_BULLET
+        env_id="InvertedDoublePendulumBulletEnv-v0",
+        reward_inputs="sa",
+        imagined_termination=True,
+        **_BULLET,
     ),
 }
 
