@@ -16,3 +16,6 @@ $PY scripts/check_targets.py --env InvertedDoublePendulumBulletEnv-v0 --threshol
 $PY scripts/check_targets.py --env InvertedDoublePendulumBulletEnv-v0 --threshold 9000 \
     --episodes 5 --seeds 0 1 2 --set imagined_termination=true \
     --out results/inverteddoublependulum_bullet_termination.jsonl
+# the defaults (imagined termination) for 10 episodes, seeds 0 and 2, at 8aebca1
+$PY scripts/check_targets.py --env InvertedDoublePendulumBulletEnv-v0 --threshold 9000 \
+    --episodes 10 --seeds 0 2 --out results/inverteddoublependulum_bullet_10ep.jsonl
