@@ -359,9 +359,11 @@ class BayesPolicySearchAgent:
         Once a policy episode has run, the policy keeps its input-output map through the new
         statistics (``keep_function``, where the policy's ``set_input_normalization`` takes
         it): otherwise each refit would silently change the policy that CMA-ES warm-starts from
-        and the incumbent check defends (Pendulum's cos-theta mean moves by most of a standard
-        deviation once the pole spends an episode upright). Before that, the initial random
-        weights are meant for standardised inputs and the statistics are simply set.
+        and the incumbent check defends (Pendulum seed 0: after its first, solved, policy episode
+        the cos-theta mean moves by 0.77 old standard deviations and the sin-theta and
+        thetadot stds shrink to 0.71x; results/oneoff/pendulum_state_stats.py). Before that,
+        the initial random weights are meant for standardised inputs and the statistics are
+        simply set.
         """
         fn = getattr(self.policy, "set_input_normalization", None)
         if fn is None:

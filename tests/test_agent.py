@@ -320,10 +320,23 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     agent = BayesPolicySearchAgent(
         "Pendulum-v1", tiny(reward="known", keep_incumbent=False, restarts=1), seed=1
     )
+    chosen = []
+    select = agent.select_restart
+
+    def recording(*args, **kwargs):
+        out = select(*args, **kwargs)
+        chosen.append((args, out[0]))
+        return out
+
+    agent.select_restart = recording
     agent.learn(2)
+    (((warm, restarts, _engine), kept),) = chosen
+    assert len(restarts) == 1 and not torch.equal(warm, restarts[0])  # two separate searches
+    torch.testing.assert_close(agent.policy.get_flat(), kept, rtol=0, atol=0)
     h = agent.history[-1]
     took = h["cmaes/best_restart_return"] > h["cmaes/warm_search_return"]
     assert h["cmaes/took_restart"] == float(took)
+    assert torch.equal(kept, restarts[0] if took else warm)
 
 
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0"])

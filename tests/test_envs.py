@@ -197,31 +197,33 @@ def test_shaped_inverted_pendulum_reward(env_factory: Callable[..., gymnasium.En
     assert min(rewards) < math.cos(0.2)  # some steps reached the termination angle
 
 
-def test_inverted_pendulum_terminal_matches_env(env_factory: Callable[..., gymnasium.Env]) -> None:
-    env_id = "InvertedPendulumBulletEnv-v0"
+# per env: the seed of the random transitions, the simulator value the env tests after each
+# step, and where the float32 observation may disagree with the env's float64 test
+_TERMINAL_CASES = {
+    "InvertedPendulumBulletEnv-v0": (
+        4,
+        lambda robot: robot.j1.current_position()[0],  # the pole angle
+        lambda v: np.abs(np.abs(v) - 0.2) < 1e-6,
+    ),
+    "InvertedDoublePendulumBulletEnv-v0": (
+        5,
+        lambda robot: robot.pos_y,  # pole2's centre of mass, from the PRE-step link state
+        lambda v: np.abs(v - 0.7) < 1e-5,
+    ),
+}
+
+
+@pytest.mark.parametrize("env_id", sorted(_TERMINAL_CASES))
+def test_terminal_fn_matches_env(env_factory: Callable[..., gymnasium.Env], env_id: str) -> None:
+    seed, probe, near_fn = _TERMINAL_CASES[env_id]
     env = env_factory(env_id)
     robot = env.unwrapped.robot
-    d = _random_transitions(env, 4, 1.0, after=lambda: robot.j1.current_position()[0])
-    term, theta = d["term"], d["after"]
+    d = _random_transitions(env, seed, 1.0, after=lambda: probe(robot))
+    term = d["term"]
     assert term.sum() >= 10 and (~term).sum() >= 100
     fn = get_env_spec(env_id).terminal_fn
     t_fn = fn(*(torch.as_tensor(d[k]) for k in ("s", "a", "s_next"))).numpy()
-    near = np.abs(np.abs(theta) - 0.2) < 1e-6  # float32 observation vs float64 angle
-    np.testing.assert_array_equal(t_fn[~near], term[~near])
-
-
-def test_inverted_double_pendulum_terminal_matches_env(
-    env_factory: Callable[..., gymnasium.Env],
-) -> None:
-    env_id = "InvertedDoublePendulumBulletEnv-v0"
-    env = env_factory(env_id)
-    robot = env.unwrapped.robot
-    d = _random_transitions(env, 5, 1.0, after=lambda: robot.pos_y)  # the env's own test value
-    term, pos_y = d["term"], d["after"]
-    assert term.sum() >= 10 and (~term).sum() >= 100
-    fn = get_env_spec(env_id).terminal_fn
-    t_fn = fn(*(torch.as_tensor(d[k]) for k in ("s", "a", "s_next"))).numpy()
-    near = np.abs(pos_y - 0.7) < 1e-5  # float32 observation vs the simulator's float64
+    near = near_fn(d["after"])
     assert (~near).sum() >= 100
     np.testing.assert_array_equal(t_fn[~near], term[~near])
 
