@@ -20,9 +20,11 @@ updates with ``psi_1 .. psi_t`` the inverse of the whitened precision is, by rep
 
 and the update appends ``u = (psi - U_t^T c) / d`` to ``U`` and ``z`` to ``z_t``: the rank-one
 update of thesis eq. 3.3, one observation at a time. Per particle and step that is one GEMM row
-against the shared ``L_0^-1`` plus two passes over the ``t x D`` history, and no D x D matrix
-per particle (memory O(H D) per particle). The history passes are the memory-bound part of a
-rollout. A dual form (store ``psi_j`` and ``R_t = chol(I + Psi_t Psi_t^T)^-1``: one pass over
+against the shared ``L_0^-1`` plus the products with the ``t x D`` history, and no D x D matrix
+per particle (memory O(H D) per particle). The history products are the costly part of a
+rollout: on the CPU they run in the fused kernel of :mod:`bayes_policy_search.kernels` (one
+pass over the rows, one call per model and step), elsewhere as two batched torch products
+(``kernel="torch"``, also the reference the tests hold the kernel to). A dual form (store ``psi_j`` and ``R_t = chol(I + Psi_t Psi_t^T)^-1``: one pass over
 the features plus O(t^2)) moves fewer bytes but needs five batched products of tiny matrices per
 step instead of two, and was slower here (346 vs 320 ms per Pendulum generation, BENCHMARKS.md).
 
@@ -57,6 +59,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from bayes_policy_search import kernels
 from bayes_policy_search.models import blr
 from bayes_policy_search.models.regressor import BLRRegressor
 
@@ -86,6 +89,7 @@ class Prediction(NamedTuple):
     mean: Tensor  # (G, B, M) predictive mean of the normalised targets (float64)
     quad: Tensor  # (G, B) phi^T A_t^-1 phi; predictive variance is noise_var (1 + quad)
     g: Tensor  # (G, B, D) (I - U_t^T U_t) psi, the next history row once observed
+    pg: Tensor | None = None  # (G, B, M K + K) probes^T g, if the fused kernel computed it
 
 
 class TrackedPosterior:
@@ -105,6 +109,12 @@ class TrackedPosterior:
         track: if False, :meth:`observe` is a no-op (the thesis's "sans hyperstate" ablation).
         dtype: of the history (float32 halves the memory traffic that dominates a rollout);
             features, means and variances are float64 whatever this is.
+        kernel: how :meth:`predict` runs the history products: ``"fused"``, the numba kernel of
+            :mod:`bayes_policy_search.kernels` (CPU only, one pass over the history); ``"torch"``,
+            batched torch ops (any device; the reference); ``"auto"``, fused where it can run.
+        workspace: a dict this posterior may keep its history buffers in, for the next
+            posterior of the same shapes to reuse (its contents are overwritten). One dict per
+            posterior alive at a time: two live posteriors must not share one.
     """
 
     def __init__(
@@ -116,11 +126,13 @@ class TrackedPosterior:
         track: bool = True,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
+        kernel: str = "auto",
+        workspace: dict | None = None,
     ) -> None:
         post = model._require_posterior()
         self.batch, self.track = int(batch), bool(track)
         self.dtype, self.device = dtype, torch.device(device)
-        kw = {"dtype": dtype, "device": self.device}
+        self.fused = resolve_kernel(kernel, self.device) == "fused"
         kw64 = {"dtype": torch.float64, "device": self.device}
         G, D, M = model.num_groups, model.num_features, model.targets_per_group
         self.num_groups, self.num_features, self.num_targets = G, D, M
@@ -144,9 +156,20 @@ class TrackedPosterior:
         self.trace0 = whiten.pow(2).sum((-2, -1)).to(**kw64)  # tr(A_0^-1) = |L_0^-1|_F^2
         self.capacity = int(capacity) if self.track else 0
         H, B = self.capacity, self.batch
-        self.g_hist = torch.zeros(G, B, H, D, **kw)  # rows g_j, t-major
-        self.dinv2_hist = torch.zeros(G, B, H, **kw)  # 1 / d_j^2
-        self.zeta_hist = torch.zeros(G, B, H, M, **kw64)  # (y_j - mean_j) / d_j^2
+
+        def buffer(name: str, shape: tuple[int, ...], dt: torch.dtype) -> Tensor:
+            # never read beyond ``steps``, so uninitialised; reused from ``workspace`` because
+            # fresh 20 MB buffers cost their page faults (about 10 ms per Pendulum generation)
+            buf = None if workspace is None else workspace.get(name)
+            if buf is None or buf.shape != shape or buf.dtype != dt or buf.device != self.device:
+                buf = torch.empty(shape, dtype=dt, device=self.device)
+                if workspace is not None:  # one buffer per name: memory as without reuse
+                    workspace[name] = buf
+            return buf
+
+        self.g_hist = buffer("g", (G, B, H, D), dtype)  # rows g_j, t-major
+        self.dinv2_hist = buffer("dinv2", (G, B, H), dtype)  # 1 / d_j^2
+        self.zeta_hist = buffer("zeta", (G, B, H, M), torch.float64)  # (y_j - mean_j) / d_j^2
         self.steps = 0
         self.max_prior_quad = torch.zeros((), **kw64)  # max |psi|^2 seen, for float32_trusted
         # embedding statistics (see BeliefEmbedding), registered before the first update
@@ -166,6 +189,8 @@ class TrackedPosterior:
         """Predictive at ``feats`` under each particle's posterior (thesis 3.1: mean
         ``phi^T w_t``, variance ``noise_var (1 + phi^T A_t^-1 phi)``)."""
         psi, mean = feats
+        if self.fused and self.track:
+            return self._predict_fused(psi, mean)
         t = self.steps
         quad = torch.linalg.vector_norm(psi, dim=-1, dtype=torch.float64).square()
         if self.track and self.dtype != torch.float64:
@@ -188,6 +213,28 @@ class TrackedPosterior:
         g = torch.baddbmm(psi, a, hist, alpha=-1.0)
         return Prediction(mean, quad, g.view(G, B, D))
 
+    def _predict_fused(self, psi: Tensor, mean: Tensor) -> Prediction:
+        """:meth:`predict` (tracking on) by :func:`kernels.history_step`: the same math, one
+        pass over the history, the embedding's probe projections of ``g`` included."""
+        G, B, D, M = self.num_groups, self.batch, self.num_features, self.num_targets
+        N, H = G * B, self.capacity
+        kw64 = {"dtype": torch.float64, "device": self.device}
+        psi = psi.contiguous()
+        mean = mean.clone(memory_format=torch.contiguous_format)
+        quad = torch.empty(G, B, **kw64)
+        g = torch.empty(G, B, D, dtype=self.dtype, device=self.device)
+        probes = self._probes64_t if self.probes is not None else torch.empty(G, 0, D, **kw64)
+        pg = torch.empty(G, B, probes.shape[1], **kw64)
+        max_quad0 = kernels.history_step(
+            self.g_hist.view(N, H, D).numpy(), self.dinv2_hist.view(N, H).numpy(),
+            self.zeta_hist.view(N, H, M).numpy(), self.steps, psi.view(N, D).numpy(),
+            mean.view(N, M).numpy(), quad.view(N).numpy(), g.view(N, D).numpy(),
+            probes.numpy(), pg.view(N, -1).numpy(), B,
+        )  # fmt: skip
+        if self.dtype != torch.float64:
+            self.max_prior_quad = self.max_prior_quad.clamp_min(max_quad0)
+        return Prediction(mean, quad, g, pg if self.probes is not None else None)
+
     def sample(self, pred: Prediction, eps: Tensor) -> Tensor:
         """``y = mean + sqrt(noise_var (1 + quad)) eps``: ``(G, B, M)`` normalised targets."""
         std = torch.sqrt(self.noise_var[:, None] * (1.0 + pred.quad))
@@ -208,7 +255,9 @@ class TrackedPosterior:
         zeta = resid * dinv2.unsqueeze(-1)
         self.zeta_hist[..., t, :] = zeta
         if self.probes is not None:
-            pg = (pred.g @ self.probes).to(torch.float64)  # probes^T g = d probes^T u
+            pg = pred.pg
+            if pg is None:
+                pg = (pred.g @ self.probes).to(torch.float64)  # probes^T g = d probes^T u
             K, M = self.embed_dim, self.num_targets
             mean_pg = pg[..., : M * K].reshape(*pg.shape[:-1], M, K)
             # beta probes^T u = (resid / d)(probes^T g / d) = zeta probes^T g
@@ -238,11 +287,26 @@ class TrackedPosterior:
             # r^T (A_0^-1 - A_t^-1) r = sum_j ((L_0^-1 r)^T u_j)^2
             probes = self.whiten.to(**kw64) @ torch.cat([pw, cov_dirs.to(**kw64)], -1)
             self.probes = probes.to(self.dtype)
+            self._probes64_t = probes.mT.contiguous()  # (G, E, D) for the fused kernel
             self.mean_acc = torch.zeros(G, self.batch, K, **kw64)
             self.cov_acc = torch.zeros(G, self.batch, K, **kw64)
             self.embed_dim = K
         cov = (self.cov_acc / self.trace0[:, None, None]).permute(1, 0, 2).reshape(self.batch, -1)
         return self.mean_acc.sum(0), cov
+
+
+def resolve_kernel(kernel: str, device: torch.device | str) -> str:
+    """``"fused"`` or ``"torch"`` for a requested history kernel (``"auto"``, ``"fused"`` or
+    ``"torch"``) on ``device``; a clear error where ``"fused"`` cannot run."""
+    if kernel not in ("auto", "fused", "torch"):
+        raise ValueError(f"kernel must be 'auto', 'fused' or 'torch', received {kernel!r}")
+    cpu = torch.device(device).type == "cpu"
+    if kernel == "fused" and not (cpu and kernels.AVAILABLE):
+        why = "numba is not installed" if cpu else f"it runs on the CPU only, not {device}"
+        raise ValueError(f"kernel='fused' cannot run: {why}; use kernel='torch' or 'auto'")
+    if kernel == "auto":
+        return "fused" if cpu and kernels.AVAILABLE else "torch"
+    return kernel
 
 
 class DenseBelief:

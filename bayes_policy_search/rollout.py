@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bayes_policy_search.belief import BeliefEmbedding, TrackedPosterior
+from bayes_policy_search.belief import BeliefEmbedding, TrackedPosterior, resolve_kernel
 from bayes_policy_search.models.regressor import BLRRegressor
 from bayes_policy_search.policy import PopulationPolicy
 
@@ -68,6 +68,9 @@ class RolloutEngine:
         dtype: of the belief histories (see
             :class:`~bayes_policy_search.belief.TrackedPosterior`); float32 is faster (see
             BENCHMARKS.md). Features, states, means, variances and returns are float64 either way.
+        kernel: of the history products (see
+            :class:`~bayes_policy_search.belief.TrackedPosterior`): ``"auto"`` (the fused numba
+            kernel on the CPU, torch ops elsewhere), ``"fused"`` or ``"torch"``.
     """
 
     def __init__(
@@ -88,6 +91,7 @@ class RolloutEngine:
         terminal_fn: RewardFn | None = None,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
+        kernel: str = "auto",
     ) -> None:
         if int(horizon) < 1:
             raise ValueError(f"horizon must be >= 1, received {horizon}")
@@ -119,6 +123,8 @@ class RolloutEngine:
         self.track_belief = bool(track_belief)
         self.embedding = embedding
         self.dtype, self.device = dtype, torch.device(device)
+        resolve_kernel(kernel, self.device)  # a clear error now, not at the first rollout
+        self.kernel = kernel
         self.state_dim = dynamics.out_dim
         self.action_dim = dynamics.in_dim - dynamics.out_dim
         kw = {"dtype": torch.float64, "device": self.device}
@@ -127,6 +133,8 @@ class RolloutEngine:
         self.discounts = [self.gamma**t for t in range(self.horizon)]
         self.terminal_fn = terminal_fn
         self._float64_fallback = False
+        # history buffers, reused from one evaluate to the next (one dict per tracked model)
+        self._workspace: dict[str, dict] = {"dynamics": {}, "reward": {}}
 
     # ------------------------------------------------------------------ noise
     def draw_noise(self, num_particles: int, generator: torch.Generator) -> RolloutNoise:
@@ -201,14 +209,18 @@ class RolloutEngine:
         pdtype = self.policy.get_flat().dtype
         thetas = thetas.to(dtype=pdtype, device=self.device)
         cap = H if self.track_belief else 0
-        hist = {"dtype": dtype, "device": self.device}
-        dyn = TrackedPosterior(self.dynamics, B, capacity=cap, track=self.track_belief, **hist)
+        hist = {"dtype": dtype, "device": self.device, "kernel": self.kernel}
+        dyn = TrackedPosterior(
+            self.dynamics, B, capacity=cap, track=self.track_belief,
+            workspace=self._workspace["dynamics"], **hist,
+        )  # fmt: skip
         beliefs = [dyn]
         rew = None
         if self.reward_model is not None:
             rew = TrackedPosterior(
-                self.reward_model, B, capacity=cap, track=self.track_belief, **hist
-            )
+                self.reward_model, B, capacity=cap, track=self.track_belief,
+                workspace=self._workspace["reward"], **hist,
+            )  # fmt: skip
             beliefs.append(rew)
         dyn_eps = _expand_noise(noise.dynamics.to(**kw), C)  # (H, G, B, M), shared over C
         rew_eps = None if noise.reward is None else _expand_noise(noise.reward.to(**kw), C)

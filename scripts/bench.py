@@ -164,11 +164,12 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
 
 
 def history_bytes(agent, C: int, P: int, H: int, itemsize: int) -> int:
-    """Bytes the belief histories stream per generation: step t reads the t rows of every
-    tracked model twice (``k = G_t psi``, then ``G_t^T a``), ``B sum_t t sum_models G D``."""
+    """Bytes of belief history a generation must read: step t reads the t earlier rows of
+    every tracked model once (the fused kernel; the torch ops read them twice),
+    ``B sum_t t sum_models G D``."""
     models = [agent.dynamics] + ([agent.reward_model] if agent.reward_model is not None else [])
     width = sum(m.num_groups * m.num_features for m in models)
-    return 2 * C * P * width * itemsize * (H * (H - 1) // 2)
+    return C * P * width * itemsize * (H * (H - 1) // 2)
 
 
 def stream_bandwidth(nbytes: int, dtype: torch.dtype, repeats: int) -> float:
@@ -180,13 +181,16 @@ def stream_bandwidth(nbytes: int, dtype: torch.dtype, repeats: int) -> float:
 
 def bench_generation(args: argparse.Namespace) -> None:
     from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search import kernels
     from bayes_policy_search.config import thesis_config
 
+    kernels.warm_up()  # numba compiles on first use; not inside a timed generation
     print(
-        "| env | C x P x H | tracking | rollout dtype | engine ms / generation | reference ms / "
-        "generation (from candidates timed) | ratio | max fitness diff to reference |"
+        "| env | C x P x H | tracking | history kernel | rollout dtype | engine ms / generation "
+        "| reference ms / generation (from candidates timed) | ratio | max fitness diff to "
+        "reference |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     floors = []
     for env_id in args.envs:
         for tracking in (True, False):
@@ -197,14 +201,18 @@ def bench_generation(args: argparse.Namespace) -> None:
             C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
             thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
             s0 = agent.sample_start_states(P)
+            # with tracking off there is no history, so no kernel to choose
+            kernel_names = ("fused", "torch") if tracking else ("-",)
             engines = {}
-            for name in ("float64", "float32"):
-                eng = agent.rollout_engine()
-                eng.dtype = getattr(torch, name)
-                engines[name] = eng
-            noise = engines["float64"].draw_noise(P, gen)
-            # interleave the dtypes so that machine noise hits both alike
-            times: dict[str, list[float]] = {k: [] for k in engines}
+            for kernel in kernel_names:
+                for name in ("float64", "float32"):
+                    eng = agent.rollout_engine()
+                    eng.dtype = getattr(torch, name)
+                    eng.kernel = "auto" if kernel == "-" else kernel
+                    engines[(kernel, name)] = eng
+            noise = next(iter(engines.values())).draw_noise(P, gen)
+            # interleave the variants so that machine noise hits all alike
+            times: dict[tuple[str, str], list[float]] = {k: [] for k in engines}
             for e in engines.values():
                 e.evaluate(thetas, s0, noise)
             for _ in range(args.repeats):
@@ -216,29 +224,37 @@ def bench_generation(args: argparse.Namespace) -> None:
             t0 = time.perf_counter()
             ref = [reference_fitness(agent, thetas[c], s0, noise) for c in range(n_ref)]
             ref_ms = 1e3 * (time.perf_counter() - t0) / n_ref * C
-            for k, e in engines.items():
+            for (kernel, name), e in engines.items():
                 fit = e.evaluate(thetas, s0, noise).returns
-                ms = 1e3 * statistics.median(times[k])
+                ms = 1e3 * statistics.median(times[(kernel, name)])
                 diff = max(abs(float(fit[c]) - ref[c]) for c in range(n_ref))
                 print(
-                    f"| {env_id} | {C} x {P} x {H} | {'on' if tracking else 'off'} | {k} | "
-                    f"{ms:.1f} | {ref_ms:.0f} ({n_ref}) | {ref_ms / ms:.0f}x | {diff:.2e} |"
+                    f"| {env_id} | {C} x {P} x {H} | {'on' if tracking else 'off'} | {kernel} | "
+                    f"{name} | {ms:.1f} | {ref_ms:.0f} ({n_ref}) | {ref_ms / ms:.0f}x | "
+                    f"{diff:.2e} |"
                 )
             if tracking:
-                for k in engines:
-                    itemsize = torch.tensor([], dtype=getattr(torch, k)).element_size()
+                for name in ("float64", "float32"):
+                    itemsize = torch.tensor([], dtype=getattr(torch, name)).element_size()
                     nbytes = history_bytes(agent, C, P, H, itemsize)
-                    gbs = stream_bandwidth(nbytes // (2 * H), getattr(torch, k), 5 * args.repeats)
-                    floors.append((env_id, k, nbytes, gbs))
+                    # a buffer the size of the whole history: what one step's reads come from
+                    whole = nbytes * 2 // (H - 1)
+                    gbs = stream_bandwidth(whole, getattr(torch, name), 5 * args.repeats)
+                    floors.append((env_id, name, nbytes, whole, gbs))
     print(
-        "\nHistory traffic (tracking on) against the read bandwidth measured in the same run: "
-        "the time no implementation of exact per-particle tracking in this layout can beat."
+        "\nHistory reads (tracking on, each row once per step, as the fused kernel reads them) "
+        "against the read bandwidth of a buffer the size of the whole history, measured in the "
+        "same run: the time no implementation of exact per-particle tracking in this layout can "
+        "beat."
     )
-    print("| env | history dtype | MB streamed / generation | read GB/s | floor ms |")
-    print("|---|---|---|---|---|")
-    for env_id, k, nbytes, gbs in floors:
+    print("| env | history dtype | history MB | MB read / generation | read GB/s | floor ms |")
+    print("|---|---|---|---|---|---|")
+    for env_id, name, nbytes, whole, gbs in floors:
         floor_ms = 1e3 * nbytes / gbs / 1e9
-        print(f"| {env_id} | {k} | {nbytes / 1e6:.0f} | {gbs:.1f} | {floor_ms:.1f} |")
+        print(
+            f"| {env_id} | {name} | {whole / 1e6:.0f} | {nbytes / 1e6:.0f} | {gbs:.1f} | "
+            f"{floor_ms:.1f} |"
+        )
 
 
 def _peak_rss_of_one_generation(env_id: str, dtype: str, tracking: bool) -> tuple[float, float]:
@@ -379,7 +395,7 @@ def bench_breakdown(args: argparse.Namespace) -> None:
     import collections
 
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search import belief
+    from bayes_policy_search import belief, kernels
     from bayes_policy_search.config import thesis_config
 
     cfg = thesis_config("Pendulum-v1", episodes=1, eval_episodes=0)
@@ -408,21 +424,29 @@ def bench_breakdown(args: argparse.Namespace) -> None:
     wrap(belief.TrackedPosterior, "features", "TrackedPosterior.features (cos, whitening, mean)")
     wrap(type(agent.policy), "population_forward", "policy population forward")
     wrap(belief.BeliefEmbedding, "__call__", "belief embedding")
-    for _ in range(2):
-        eng.evaluate(th, s0, nz)
-    acc.clear()
-    total = 0.0
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        eng.evaluate(th, s0, nz)
-        total += time.perf_counter() - t0
-    print(f"total: {1e3 * total / args.repeats:.0f} ms per generation (mean of {args.repeats})")
-    nz1 = eng.draw_noise(1, gen)
-    one = 1e3 * median_time(lambda: eng.evaluate(th[:1], s0[:1], nz1), args.repeats)
-    print(f"the same rollout with C x P = 1 x 1 (per-op cost only): {one:.0f} ms")
-    print("| part | ms / generation | share |\n|---|---|---|")
-    for k, v in sorted(acc.items(), key=lambda kv: -kv[1]):
-        print(f"| {k} | {1e3 * v / args.repeats:.0f} | {100 * v / total:.0f}% |")
+    kernels.warm_up()
+    for kernel in ("fused", "torch"):
+        eng.kernel = kernel
+        for _ in range(2):
+            eng.evaluate(th, s0, nz)
+        acc.clear()
+        total = 0.0
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            eng.evaluate(th, s0, nz)
+            total += time.perf_counter() - t0
+        print(
+            f"\nhistory kernel {kernel}: {1e3 * total / args.repeats:.0f} ms per generation "
+            f"(mean of {args.repeats})"
+        )
+        nz1 = eng.draw_noise(1, gen)
+        one = 1e3 * median_time(lambda nz1=nz1: eng.evaluate(th[:1], s0[:1], nz1), args.repeats)
+        print(f"the same rollout with C x P = 1 x 1 (per-op cost only): {one:.0f} ms")
+        print("| part | ms / generation | share |\n|---|---|---|")
+        parts = sorted(acc.items(), key=lambda kv: -kv[1])
+        acc.clear()
+        for k, v in parts:
+            print(f"| {k} | {1e3 * v / args.repeats:.0f} | {100 * v / total:.0f}% |")
 
 
 def bench_evaluation(args: argparse.Namespace) -> None:

@@ -84,18 +84,20 @@ def _reference(dyn, rew, policy, emb, theta, s0, noise, H, gamma, track):
     return torch.stack(out).mean()
 
 
+@pytest.mark.parametrize("kernel", ["fused", "torch"])
 @pytest.mark.parametrize("track", [True, False])
 @pytest.mark.parametrize("belief_input", [True, False])
 @pytest.mark.parametrize("shared", [False, True])
-def test_batched_engine_equals_per_particle_loop(track, belief_input, shared):
+def test_batched_engine_equals_per_particle_loop(track, belief_input, shared, kernel):
     dyn, rew = _fitted_models(shared)
     K = 3 if belief_input else 0
     policy = _policy(K)
     emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5)) if K else None
     H, P, C = 6, 4, 3
     eng = RolloutEngine(
-        dyn, policy, horizon=H, gamma=0.9, reward_model=rew, embedding=emb, track_belief=track
-    )
+        dyn, policy, horizon=H, gamma=0.9, reward_model=rew, embedding=emb, track_belief=track,
+        kernel=kernel,
+    )  # fmt: skip
     gen = torch.Generator().manual_seed(1)
     thetas = torch.randn(C, policy.num_params, generator=gen, dtype=f64)
     s0 = torch.randn(P, S, generator=gen, dtype=f64)
@@ -190,6 +192,11 @@ def test_engine_rejects_bad_arguments():
         RolloutEngine(dyn, _policy(2), horizon=3, gamma=0.9, reward_model=rew)
     with pytest.raises(ValueError, match="dtype"):
         RolloutEngine(dyn, policy, horizon=3, gamma=0.9, reward_model=rew, dtype=torch.float16)
+    with pytest.raises(ValueError, match="kernel must be"):
+        RolloutEngine(dyn, policy, horizon=3, gamma=0.9, reward_model=rew, kernel="numba")
+    with pytest.raises(ValueError, match=r"CPU only.*kernel='torch'"):
+        RolloutEngine(dyn, policy, horizon=3, gamma=0.9, reward_model=rew, kernel="fused",
+                      device="cuda")  # fmt: skip
     eng = RolloutEngine(dyn, policy, horizon=3, gamma=0.9, reward_model=rew)
     gen = torch.Generator().manual_seed(0)
     with pytest.raises(ValueError, match="thetas"):
@@ -204,13 +211,14 @@ def test_engine_rejects_bad_arguments():
         )
 
 
-def test_tracked_posterior_many_updates_equal_cholesky_updates_and_dense_belief():
+@pytest.mark.parametrize("kernel", ["fused", "torch"])
+def test_tracked_posterior_many_updates_equal_cholesky_updates_and_dense_belief(kernel):
     from bayes_policy_search.belief import DenseBelief
 
     dyn, _rew = _fitted_models(shared=True)
     emb = BeliefEmbedding([dyn], 3, torch.Generator().manual_seed(2))
     B, T = 3, 40
-    tp = TrackedPosterior(dyn, B, capacity=T)
+    tp = TrackedPosterior(dyn, B, capacity=T, kernel=kernel)
     dense = [DenseBelief(dyn) for _ in range(B)]
     emb([tp])  # registers the embedding statistics before the first update
     g = torch.Generator().manual_seed(9)
@@ -230,6 +238,42 @@ def test_tracked_posterior_many_updates_equal_cholesky_updates_and_dense_belief(
             dyn.noise_var * (1 + pred.quad[:, b]), v[:, 0], rtol=1e-9, atol=1e-9
         )
         torch.testing.assert_close(e_tracked[b], emb([dense[b]])[0], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fused_kernel_equals_torch_ops_step_by_step(shared, dtype):
+    # every output of a tracked step, the embedding included, from both kernels on the same
+    # inputs, over more steps than the history's first rows; the workspace is reused between
+    # two rollouts as the engine does
+    dyn, _rew = _fitted_models(shared=shared)
+    emb = BeliefEmbedding([dyn], 3, torch.Generator().manual_seed(2))
+    B, T = 5, 12
+    tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == f64 else {"rtol": 1e-4, "atol": 1e-5}
+    workspace: dict = {}
+    for rollout in range(2):
+        tps = {
+            k: TrackedPosterior(dyn, B, capacity=T, dtype=dtype, kernel=k,
+                                workspace=workspace if k == "fused" else None)
+            for k in ("fused", "torch")
+        }  # fmt: skip
+        for tp in tps.values():
+            emb([tp])
+        g = torch.Generator().manual_seed(rollout)
+        for _ in range(T):
+            x = torch.randn(B, S + A, generator=g, dtype=f64)
+            preds = {k: tp.predict(tp.features(x)) for k, tp in tps.items()}
+            pf, pt = preds["fused"], preds["torch"]
+            torch.testing.assert_close(pf.mean, pt.mean, **tol)
+            torch.testing.assert_close(pf.quad, pt.quad, **tol)
+            torch.testing.assert_close(pf.g, pt.g, **tol)
+            y = tps["torch"].sample(pt, torch.randn(pt.mean.shape, generator=g, dtype=f64))
+            for k, tp in tps.items():
+                tp.observe(preds[k], y)
+            torch.testing.assert_close(emb([tps["fused"]]), emb([tps["torch"]]), **tol)
+        assert tps["fused"].max_prior_quad.item() == pytest.approx(
+            tps["torch"].max_prior_quad.item(), rel=1e-6
+        )
 
 
 def test_float64_engine_finite_on_ill_conditioned_posterior():
@@ -254,8 +298,9 @@ def _ill_conditioned_models():
     return dyn, rew
 
 
+@pytest.mark.parametrize("kernel", ["fused", "torch"])
 @pytest.mark.parametrize("ill_conditioned", [False, True])
-def test_float32_history_matches_float64_engine(ill_conditioned):
+def test_float32_history_matches_float64_engine(ill_conditioned, kernel):
     # float32 only stores the whitened histories; features, means and states stay float64
     g = torch.Generator().manual_seed(0)
     dyn, rew = _ill_conditioned_models() if ill_conditioned else _fitted_models()
@@ -266,8 +311,9 @@ def test_float32_history_matches_float64_engine(ill_conditioned):
     out = {}
     for dtype in (torch.float32, f64):
         eng = RolloutEngine(
-            dyn, policy, horizon=25, gamma=0.99, reward_model=rew, embedding=emb, dtype=dtype
-        )
+            dyn, policy, horizon=25, gamma=0.99, reward_model=rew, embedding=emb, dtype=dtype,
+            kernel=kernel,
+        )  # fmt: skip
         out[dtype] = eng.evaluate(th, s0, eng.draw_noise(7, torch.Generator().manual_seed(1)))
     assert torch.isfinite(out[torch.float32].particle_returns).all()
     ref = out[f64]

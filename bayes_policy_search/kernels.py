@@ -1,0 +1,106 @@
+"""Fused CPU kernel for one tracked rollout step's belief-history products.
+
+:meth:`bayes_policy_search.belief.TrackedPosterior.predict` needs, for every particle with
+history rows ``g_1 .. g_t`` (unnormalised Sherman-Morrison rows, see
+:mod:`bayes_policy_search.belief`) and a new whitened feature vector ``psi``:
+
+    k_j = g_j^T psi,   a_j = k_j / d_j^2,
+    quad = |psi|^2 - sum_j k_j a_j,   mean += sum_j k_j zeta_j,   g = psi - sum_j a_j g_j,
+
+and the belief embedding needs ``probes^T g``. In batched torch ops that is two passes over
+the ``t x D`` history of every particle (a ``bmm`` for ``k``, a ``baddbmm`` for ``g``) and
+about ten more small ops, per model and step. :func:`history_step` does it all in one call,
+row by row: each row is read once and used for its dot product and, still in L1, for its
+axpy. The torch path in ``TrackedPosterior.predict`` is the reference (and the path on other
+devices); tests check one against the other. BENCHMARKS.md has what it gains, and why not more.
+
+numba compiles the kernel on first use (about a second per history dtype; cached on disk where
+the package directory is writable). Without numba (:data:`AVAILABLE` False) the torch path is
+used. The kernel runs on one thread.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps odd platforms going
+    numba = None
+
+AVAILABLE = numba is not None
+"""Whether the fused kernel can run (numba is importable)."""
+
+# reassociation lets LLVM vectorise the length-D loops (the dot products); results differ from
+# the torch path by round-off only
+_FASTMATH = {"reassoc", "contract", "nsz"}
+
+
+def _history_step(hist, dinv2, zeta, t, psi, mean, quad, g, probes, pg, batch):  # pragma: no cover
+    """For each particle ``n`` of ``N = G * batch`` (group-major: group ``n // batch``), with
+    ``k_j = hist[n, j] . psi[n]`` and ``a_j = k_j dinv2[n, j]`` over ``j < t``:
+
+        quad[n] = max(|psi[n]|^2 - sum_j k_j a_j, 0),   mean[n] += sum_j k_j zeta[n, j],
+        g[n] = psi[n] - sum_j a_j hist[n, j],           pg[n] = probes[group] g[n],
+
+    and return ``max_n |psi[n]|^2``. All sums in float64; ``hist``, ``dinv2`` and ``g`` in the
+    history dtype, everything else float64. Shapes: ``hist (N, H, D)``, ``dinv2 (N, H)``,
+    ``zeta (N, H, M)``, ``psi (N, D)``, ``mean (N, M)`` (updated in place), ``quad (N,)``,
+    ``g (N, D)``, ``probes (G, E, D)``, ``pg (N, E)``; ``E = 0`` skips the probes.
+    """
+    N, _, D = hist.shape
+    M = zeta.shape[2]
+    E = probes.shape[1]
+    gs = np.empty(D)  # g[n] in float64 while it is built
+    max_quad0 = 0.0
+    for n in range(N):
+        p = psi[n]
+        quad0 = 0.0
+        for d in range(D):
+            gs[d] = p[d]
+            quad0 += p[d] * p[d]
+        max_quad0 = max(max_quad0, quad0)
+        q = 0.0
+        for j in range(t):  # each row once: its dot product, then (still in L1) its axpy
+            row = hist[n, j]
+            k = 0.0
+            for d in range(D):
+                k += row[d] * p[d]
+            a = k * dinv2[n, j]
+            q += k * a
+            for m in range(M):
+                mean[n, m] += k * zeta[n, j, m]
+            for d in range(D):
+                gs[d] -= a * row[d]
+        quad[n] = max(quad0 - q, 0.0)
+        gn = g[n]
+        for d in range(D):
+            gn[d] = gs[d]
+        for c in range(E):
+            pr = probes[n // batch, c]
+            s = 0.0
+            for d in range(D):
+                s += gs[d] * pr[d]
+            pg[n, c] = s
+    return max_quad0
+
+
+if AVAILABLE:
+    history_step = numba.njit(fastmath=_FASTMATH, boundscheck=False, cache=True, nogil=True)(
+        _history_step
+    )
+else:  # pragma: no cover
+    history_step = None
+
+
+def warm_up() -> None:
+    """Compile :func:`history_step` for both history dtypes now (it compiles on first use
+    otherwise, inside the first timed generation)."""
+    if not AVAILABLE:
+        return
+    for dtype in (np.float64, np.float32):
+        history_step(
+            np.zeros((1, 2, 2), dtype), np.zeros((1, 2), dtype), np.zeros((1, 2, 1)), 1,
+            np.zeros((1, 2)), np.zeros((1, 1)), np.zeros(1), np.zeros((1, 2), dtype),
+            np.zeros((1, 1, 2)), np.zeros((1, 1)), 1,
+        )  # fmt: skip
