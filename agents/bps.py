@@ -488,13 +488,21 @@ class BayesPolicySearchAgent:
         Both are scored on the same fresh start states and noise, ``config.eval_particles``
         particles over ``config.incumbent_horizon`` steps; these draws are independent of the
         ones CMA-ES selected on, so neither score carries the optimiser's selection bias. Ties go
-        to the candidate. Returns the chosen vector and the logged ``cmaes/*`` scalars.
+        to the candidate; with ``config.incumbent_margin`` > 0 the candidate must win by that many
+        standard errors of the difference. Returns the chosen vector and the logged ``cmaes/*``
+        scalars.
         """
-        inc_ret, cand_ret = self._judge([incumbent, candidate], engine)
-        keep = inc_ret > cand_ret or not math.isfinite(cand_ret)
+        returns = self._judge([incumbent, candidate], engine)  # (2, P)
+        inc_ret, cand_ret = returns.mean(-1).tolist()
+        # standard error of the mean particle-wise difference (same starts and noise for both)
+        diff = returns[1] - returns[0]
+        se = float(diff.std() / math.sqrt(diff.numel())) if diff.numel() > 1 else 0.0
+        keep = inc_ret > cand_ret - self.config.incumbent_margin * se
+        keep = keep or not math.isfinite(cand_ret)
         scalars = {
             "cmaes/incumbent_return": inc_ret,
             "cmaes/candidate_return": cand_ret,
+            "cmaes/incumbent_diff_se": se,
             "cmaes/kept_incumbent": float(keep),
         }
         return (incumbent if keep else candidate).to(torch.float64), scalars
@@ -506,7 +514,7 @@ class BayesPolicySearchAgent:
         under the current models, judged like :meth:`incumbent_check` (fresh common random
         numbers, ``eval_particles`` particles, ``incumbent_horizon`` steps). Ties go to the
         warm-started one. Returns the chosen vector and the logged ``cmaes/*`` scalars."""
-        rets = self._judge([warm, *restarts], engine)
+        rets = self._judge([warm, *restarts], engine).mean(-1).tolist()
         finite = [r if math.isfinite(r) else -math.inf for r in rets]
         i = max(range(len(finite)), key=lambda k: (finite[k], -k))
         scalars = {
@@ -516,9 +524,9 @@ class BayesPolicySearchAgent:
         }
         return ([warm, *restarts][i]).to(torch.float64), scalars
 
-    def _judge(self, thetas: list[Tensor], engine: RolloutEngine | None) -> list[float]:
-        """Imagined returns of flat policies on one fresh draw of start states and noise
-        (``eval_particles`` particles, ``incumbent_horizon`` steps)."""
+    def _judge(self, thetas: list[Tensor], engine: RolloutEngine | None) -> Tensor:
+        """Imagined returns ``(len(thetas), eval_particles)`` of flat policies, per particle, on
+        one fresh draw of start states and noise (``incumbent_horizon`` steps)."""
         c = self.config
         horizon = c.incumbent_horizon or c.horizon
         if engine is None or engine.horizon != horizon:
@@ -526,7 +534,7 @@ class BayesPolicySearchAgent:
         s0 = self.sample_start_states(c.eval_particles)
         noise = engine.draw_noise(c.eval_particles, self.rollout_generator)
         stacked = torch.stack([torch.as_tensor(t) for t in thetas]).to(self.device, torch.float64)
-        return engine.evaluate(stacked, s0, noise).returns.tolist()
+        return engine.evaluate(stacked, s0, noise).particle_returns.cpu()
 
     def _model_error(self, ep: Episode) -> dict[str, float]:
         """One-step error of the fitted models on the new episode, before it is added."""

@@ -24,9 +24,10 @@ against the shared ``L_0^-1`` plus the products with the ``t x D`` history, and 
 per particle (memory O(H D) per particle). The history products are the costly part of a
 rollout: on the CPU they run in the fused kernel of :mod:`bayes_policy_search.kernels` (one
 pass over the rows, one call per model and step), elsewhere as two batched torch products
-(``kernel="torch"``, also the reference the tests hold the kernel to). A dual form (store ``psi_j`` and ``R_t = chol(I + Psi_t Psi_t^T)^-1``: one pass over
-the features plus O(t^2)) moves fewer bytes but needs five batched products of tiny matrices per
-step instead of two, and was slower here (346 vs 320 ms per Pendulum generation, BENCHMARKS.md).
+(``kernel="torch"``, also the reference the tests hold the kernel to). A dual form in torch
+ops (store ``psi_j`` and ``R_t = chol(I + Psi_t Psi_t^T)^-1``: one pass over the features plus
+O(t^2)) moved fewer bytes but needed five batched products of tiny matrices per step instead of
+two, and was slower (346 vs 320 ms per Pendulum generation, before the fused kernel existed).
 
 Precision: only the history (the rows ``g_j = d_j u_j``, the memory-bound part) and its two
 products run in ``dtype``. The whitened features ``psi``, ``|psi|^2``, the means (``phi^T w_0``

@@ -114,6 +114,11 @@ class BPSConfig:
     only the random initial policy to compare with). Not in the thesis: Algorithm 2 always
     takes the new policy, and a restart at sigma0 = 2 can end an epoch worse than it began
     (MountainCar fell from 93 to -100 after solving). Measured effects in README, Results"""
+    incumbent_margin: float = 0.0
+    """with ``keep_incumbent``: the candidate replaces the incumbent only if its imagined return
+    beats the incumbent's by more than this many standard errors of the difference (the
+    particle-wise differences: both run on the same starts and noise). 0: the higher return
+    wins. Not in the thesis; a guard against replacing a policy on Monte Carlo noise"""
     incumbent_horizon: int | None = None
     """imagined steps of the incumbent check (None: ``horizon``). Longer than H, it judges the
     two policies on more of the episode than the fitness sees (Pendulum: 200, its episode)"""
@@ -164,6 +169,15 @@ class BPSConfig:
         if self.rollout_dtype not in ("float32", "float64"):
             raise ValueError(
                 f"rollout_dtype must be 'float32' or 'float64', received {self.rollout_dtype!r}"
+            )
+        if not (
+            isinstance(self.incumbent_margin, (int, float))
+            and self.incumbent_margin >= 0
+            and math.isfinite(self.incumbent_margin)
+        ):
+            raise ValueError(
+                f"incumbent_margin must be a finite number >= 0 (standard errors), received "
+                f"{self.incumbent_margin!r}"
             )
         if self.incumbent_horizon is not None and (
             not isinstance(self.incumbent_horizon, int) or self.incumbent_horizon < 1

@@ -49,6 +49,7 @@ def run_seed(job: tuple[str, int, int, dict]) -> dict:
         "cmaes/kept_incumbent",
         "cmaes/incumbent_return",
         "cmaes/candidate_return",
+        "cmaes/incumbent_diff_se",
         "cmaes/took_restart",
         "cmaes/warm_search_return",
         "cmaes/best_restart_return",

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -273,6 +274,38 @@ def test_refit_keeps_the_policy_that_ran():
     torch.testing.assert_close(agent.policy(s, e), before, rtol=0, atol=1e-12)
 
 
+def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference():
+    import dataclasses
+
+    config = tiny(
+        reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30
+    )
+    agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0)
+    agent.learn(1)
+    agent.fit_models()
+    n = agent.policy.num_params
+    gen = torch.Generator().manual_seed(4)
+    inc, cand = torch.randn(2, n, generator=gen, dtype=torch.float64)
+    state = agent.rollout_generator.get_state()
+    # the slow, obvious version: both policies on the same draws, then a textbook paired SE
+    engine = agent.rollout_engine(30)
+    s0 = agent.sample_start_states(60)
+    rets = engine.evaluate(
+        torch.stack([inc, cand]), s0, engine.draw_noise(60, agent.rollout_generator)
+    )
+    diff = (rets.particle_returns[1] - rets.particle_returns[0]).tolist()
+    mean = sum(diff) / len(diff)
+    se = math.sqrt(sum((d - mean) ** 2 for d in diff) / (len(diff) - 1) / len(diff))
+    better, worse = (cand, inc) if mean > 0 else (inc, cand)
+    z = abs(mean) / se  # how many standard errors the better one wins by
+    for margin, expect in ((0.0, better), (0.9 * z, better), (1.1 * z, worse)):
+        agent.config = dataclasses.replace(config, incumbent_margin=margin)
+        agent.rollout_generator.set_state(state)  # the same draws as above
+        chosen, scalars = agent.incumbent_check(worse, better)
+        assert torch.equal(chosen, expect), margin
+        assert scalars["cmaes/incumbent_diff_se"] == pytest.approx(se, rel=1e-9)
+
+
 def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     config = tiny(
         reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30
@@ -316,6 +349,9 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
         tiny(incumbent_horizon=0)
     with pytest.raises(ValueError, match="restarts"):
         tiny(restarts=-1)
+    for bad in (-1.0, float("nan"), "2"):
+        with pytest.raises(ValueError, match="incumbent_margin"):
+            tiny(incumbent_margin=bad)
     # inside learn, with one restart: the kept policy is the logged winner of the restart check
     agent = BayesPolicySearchAgent(
         "Pendulum-v1", tiny(reward="known", keep_incumbent=False, restarts=1), seed=1
