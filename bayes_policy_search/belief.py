@@ -112,7 +112,8 @@ class TrackedPosterior:
             features, means and variances are float64 whatever this is.
         kernel: how :meth:`predict` runs the history products: ``"fused"``, the numba kernel of
             :mod:`bayes_policy_search.kernels` (CPU only, one pass over the history); ``"torch"``,
-            batched torch ops (any device; the reference); ``"auto"``, fused where it can run.
+            batched torch ops (any device; the reference); ``"auto"``, fused on the CPU when torch
+            uses one thread (see :func:`resolve_kernel`).
         workspace: a dict this posterior may keep its history buffers in, for the next
             posterior of the same shapes to reuse (its contents are overwritten). One dict per
             posterior alive at a time: two live posteriors must not share one.
@@ -298,7 +299,8 @@ class TrackedPosterior:
 
 def resolve_kernel(kernel: str, device: torch.device | str) -> str:
     """``"fused"`` or ``"torch"`` for a requested history kernel (``"auto"``, ``"fused"`` or
-    ``"torch"``) on ``device``; a clear error where ``"fused"`` cannot run."""
+    ``"torch"``) on ``device``; a clear error where ``"fused"`` cannot run. ``"auto"`` is fused
+    on the CPU when torch runs on one thread (the default of scripts/train.py)."""
     if kernel not in ("auto", "fused", "torch"):
         raise ValueError(f"kernel must be 'auto', 'fused' or 'torch', received {kernel!r}")
     cpu = torch.device(device).type == "cpu"
@@ -306,7 +308,10 @@ def resolve_kernel(kernel: str, device: torch.device | str) -> str:
         why = "numba is not installed" if cpu else f"it runs on the CPU only, not {device}"
         raise ValueError(f"kernel='fused' cannot run: {why}; use kernel='torch' or 'auto'")
     if kernel == "auto":
-        return "fused" if cpu and kernels.AVAILABLE else "torch"
+        # the kernel runs on one thread; with more, torch's threaded products were faster
+        # (Pendulum, 2 threads, quiet machine: 162 ms against 204 ms a generation; BENCHMARKS.md)
+        one_thread = torch.get_num_threads() == 1
+        return "fused" if cpu and kernels.AVAILABLE and one_thread else "torch"
     return kernel
 
 

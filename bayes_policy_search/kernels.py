@@ -16,7 +16,7 @@ devices); tests check one against the other. BENCHMARKS.md has what it gains, an
 
 numba compiles the kernel on first use (about a second per history dtype; cached on disk where
 the package directory is writable). Without numba (:data:`AVAILABLE` False) the torch path is
-used. The kernel runs on one thread.
+used. The kernel runs on one thread, so ``kernel="auto"`` takes it only when torch does too.
 """
 
 from __future__ import annotations

@@ -70,7 +70,8 @@ class RolloutEngine:
             BENCHMARKS.md). Features, states, means, variances and returns are float64 either way.
         kernel: of the history products (see
             :class:`~bayes_policy_search.belief.TrackedPosterior`): ``"auto"`` (the fused numba
-            kernel on the CPU, torch ops elsewhere), ``"fused"`` or ``"torch"``.
+            kernel on the CPU with one torch thread, torch ops otherwise), ``"fused"`` or
+            ``"torch"``.
     """
 
     def __init__(

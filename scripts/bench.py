@@ -262,8 +262,10 @@ def _peak_rss_of_one_generation(env_id: str, dtype: str, tracking: bool) -> tupl
     import resource
 
     from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search import kernels
     from bayes_policy_search.config import thesis_config
 
+    kernels.warm_up()  # numba's compiler memory is not the rollout's
     cfg = thesis_config(
         env_id, episodes=1, eval_episodes=0, belief_tracking=tracking, rollout_dtype=dtype
     )

@@ -276,6 +276,21 @@ def test_fused_kernel_equals_torch_ops_step_by_step(shared, dtype):
         )
 
 
+def test_auto_kernel_is_fused_on_one_cpu_thread_only():
+    from bayes_policy_search.belief import resolve_kernel
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert resolve_kernel("auto", "cpu") == "fused"
+        assert resolve_kernel("auto", "cuda") == "torch"
+        torch.set_num_threads(2)
+        assert resolve_kernel("auto", "cpu") == "torch"
+        assert resolve_kernel("fused", "cpu") == "fused"  # asked for: whatever the threads
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_float64_engine_finite_on_ill_conditioned_posterior():
     # deterministic data and a tiny noise floor: the fitted precision is badly conditioned
     g = torch.Generator().manual_seed(0)
