@@ -160,8 +160,8 @@ class TrackedPosterior:
         H, B = self.capacity, self.batch
 
         def buffer(name: str, shape: tuple[int, ...], dt: torch.dtype) -> Tensor:
-            # never read beyond ``steps``, so uninitialised; reused from ``workspace`` because
-            # fresh 20 MB buffers cost their page faults (about 10 ms per Pendulum generation)
+            # never read beyond ``steps``, so uninitialised, and reused from ``workspace``: no
+            # zero-fill and no fresh pages every generation (results/oneoff/profile_generation.py)
             buf = None if workspace is None else workspace.get(name)
             if buf is None or buf.shape != shape or buf.dtype != dt or buf.device != self.device:
                 buf = torch.empty(shape, dtype=dt, device=self.device)
@@ -191,7 +191,7 @@ class TrackedPosterior:
         """Predictive at ``feats`` under each particle's posterior (thesis 3.1: mean
         ``phi^T w_t``, variance ``noise_var (1 + phi^T A_t^-1 phi)``)."""
         psi, mean = feats
-        if self.fused and self.track:
+        if self.fused and self.track and not psi.requires_grad:  # numba sees no autograd
             return self._predict_fused(psi, mean)
         t = self.steps
         quad = torch.linalg.vector_norm(psi, dim=-1, dtype=torch.float64).square()

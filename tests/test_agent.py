@@ -274,16 +274,21 @@ def test_refit_keeps_the_policy_that_ran():
     torch.testing.assert_close(agent.policy(s, e), before, rtol=0, atol=1e-12)
 
 
-def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference():
-    import dataclasses
-
+def _judged_agent():
+    """A Pendulum agent fitted to its random episode, set up for the incumbent check."""
     config = tiny(
         reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30
     )
     agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0)
     agent.learn(1)
     agent.fit_models()
-    n = agent.policy.num_params
+    return agent, config, agent.policy.num_params
+
+
+def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference():
+    import dataclasses
+
+    agent, config, n = _judged_agent()
     gen = torch.Generator().manual_seed(4)
     inc, cand = torch.randn(2, n, generator=gen, dtype=torch.float64)
     state = agent.rollout_generator.get_state()
@@ -307,13 +312,7 @@ def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference
 
 
 def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
-    config = tiny(
-        reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30
-    )
-    agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0)
-    agent.learn(1)
-    agent.fit_models()
-    n = agent.policy.num_params
+    agent, _config, n = _judged_agent()
     still = torch.zeros(n, dtype=torch.float64)  # a = 0 everywhere
     spin = still.clone()
     spin[-1] = 10.0  # output bias: full torque one way, the pendulum spins up
