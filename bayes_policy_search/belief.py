@@ -173,6 +173,7 @@ class TrackedPosterior:
         self.dinv2_hist = buffer("dinv2", (G, B, H), dtype)  # 1 / d_j^2
         self.zeta_hist = buffer("zeta", (G, B, H, M), torch.float64)  # (y_j - mean_j) / d_j^2
         self.steps = 0
+        self._slot_pending: Tensor | None = None  # history row t, if the kernel filled it
         self.max_prior_quad = torch.zeros((), **kw64)  # max |psi|^2 seen, for float32_trusted
         # embedding statistics (see BeliefEmbedding), registered before the first update
         self.probes: Tensor | None = None  # (G, D, M * K + K) whitened probe directions
@@ -224,12 +225,19 @@ class TrackedPosterior:
         psi = psi.contiguous()
         mean = mean.clone(memory_format=torch.contiguous_format)
         quad = torch.empty(G, B, **kw64)
-        g = torch.empty(G, B, D, dtype=self.dtype, device=self.device)
+        t = self.steps
+        if t < H and self._slot_pending is None:
+            # the kernel writes g straight into history row t, where observe would copy it (a
+            # strided copy of 11 ms a Pendulum generation); observe checks it is this one
+            g = self.g_hist[:, :, t]
+            self._slot_pending = g
+        else:  # a second prediction before observe, or no row left: a row of its own
+            g = torch.empty(G, B, D, dtype=self.dtype, device=self.device)
         probes = self._probes64_t if self.probes is not None else torch.empty(G, 0, D, **kw64)
         pg = torch.empty(G, B, probes.shape[1], **kw64)
         max_quad0 = kernels.history_step(
             self.g_hist.view(N, H, D).numpy(), self.dinv2_hist.view(N, H).numpy(),
-            self.zeta_hist.view(N, H, M).numpy(), self.steps, psi.view(N, D).numpy(),
+            self.zeta_hist.view(N, H, M).numpy(), t, psi.view(N, D).numpy(),
             mean.view(N, M).numpy(), quad.view(N).numpy(), g.view(N, D).numpy(),
             probes.numpy(), pg.view(N, -1).numpy(), B,
         )  # fmt: skip
@@ -250,7 +258,9 @@ class TrackedPosterior:
         t = self.steps
         if t >= self.capacity:
             raise RuntimeError(f"TrackedPosterior capacity {self.capacity} exceeded")
-        self.g_hist[:, :, t] = pred.g
+        if pred.g is not self._slot_pending:  # else the fused kernel wrote row t already
+            self.g_hist[:, :, t] = pred.g
+        self._slot_pending = None
         dinv2 = 1.0 / (1.0 + pred.quad)  # 1 / d^2, (G, B)
         resid = y - pred.mean  # (G, B, M)
         self.dinv2_hist[..., t] = dinv2

@@ -99,8 +99,10 @@ def warm_up() -> None:
     if not AVAILABLE:
         return
     for dtype in (np.float64, np.float32):
-        history_step(
-            np.zeros((1, 2, 2), dtype), np.zeros((1, 2), dtype), np.zeros((1, 2, 1)), 1,
-            np.zeros((1, 2)), np.zeros((1, 1)), np.zeros(1), np.zeros((1, 2), dtype),
-            np.zeros((1, 1, 2)), np.zeros((1, 1)), 1,
-        )  # fmt: skip
+        hist = np.zeros((2, 3, 2), dtype)
+        # g as a contiguous array and as a row of the history (a strided view)
+        for g in (np.zeros((2, 2), dtype), hist[:, 2]):
+            history_step(
+                hist, np.zeros((2, 3), dtype), np.zeros((2, 3, 1)), 1, np.zeros((2, 2)),
+                np.zeros((2, 1)), np.zeros(2), g, np.zeros((1, 1, 2)), np.zeros((2, 1)), 2,
+            )  # fmt: skip

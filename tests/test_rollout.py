@@ -276,6 +276,26 @@ def test_fused_kernel_equals_torch_ops_step_by_step(shared, dtype):
         )
 
 
+def test_fused_kernel_two_predictions_before_an_update_keep_their_own_rows():
+    # the fused kernel writes g straight into the next history row; a second prediction
+    # before observe must not overwrite the first one's row
+    dyn, _rew = _fitted_models()
+    B = 4
+    tps = {k: TrackedPosterior(dyn, B, capacity=3, kernel=k) for k in ("fused", "torch")}
+    g = torch.Generator().manual_seed(3)
+    x1, x2, xq = (torch.randn(B, S + A, generator=g, dtype=f64) for _ in range(3))
+    y = torch.randn(dyn.num_groups, B, dyn.targets_per_group, generator=g, dtype=f64)
+    out = {}
+    for k, tp in tps.items():
+        tp.observe(tp.predict(tp.features(x2)), y)  # one ordinary step first
+        first = tp.predict(tp.features(x1))
+        tp.predict(tp.features(x2))  # not observed
+        tp.observe(first, y)
+        out[k] = tp.predict(tp.features(xq))
+    for a, b in zip(out["fused"][:3], out["torch"][:3]):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
 def test_auto_kernel_is_fused_on_one_cpu_thread_only():
     from bayes_policy_search.belief import resolve_kernel
 

@@ -7,6 +7,7 @@ with torch ops (argument "torch"). It also runs on commits before the fused kern
     OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python results/oneoff/profile_generation.py [fused|torch]
 """
 
+import inspect
 import sys
 
 import torch
@@ -15,19 +16,22 @@ from torch.profiler import profile
 from agents.bps import BayesPolicySearchAgent
 from bayes_policy_search.config import thesis_config
 
-try:
+from bayes_policy_search.rollout import RolloutEngine
+
+# before the fused kernel (53a18a3) the engine has no kernel argument; its package has no
+# kernels module either (an editable install would hand over the current one: not imported)
+has_kernel = "kernel" in inspect.signature(RolloutEngine.__init__).parameters
+if has_kernel:
     from bayes_policy_search import kernels
 
     kernels.warm_up()
-except ImportError:  # before the fused kernel
-    kernels = None
 
 torch.set_num_threads(1)
 cfg = thesis_config("Pendulum-v1", episodes=1, eval_episodes=0)
 agent = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=0).learn()
 agent.fit_models()
 eng = agent.rollout_engine()
-if kernels is not None:
+if has_kernel:
     eng.kernel = sys.argv[1] if len(sys.argv) > 1 else "fused"
 gen = torch.Generator().manual_seed(1)
 th = torch.randn(16, agent.policy.num_params, generator=gen, dtype=torch.float64)
@@ -37,5 +41,5 @@ eng.evaluate(th, s0, nz)
 with profile(record_shapes=True) as prof:
     for _ in range(3):
         eng.evaluate(th, s0, nz)
-print(f"kernel={getattr(eng, 'kernel', 'torch (before the fused kernel)')}, 3 generations")
+print(f"kernel={eng.kernel if has_kernel else 'torch ops (before the fused kernel)'}, 3 generations")
 print(prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=15))
