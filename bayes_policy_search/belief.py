@@ -258,9 +258,13 @@ class TrackedPosterior:
         t = self.steps
         if t >= self.capacity:
             raise RuntimeError(f"TrackedPosterior capacity {self.capacity} exceeded")
-        if pred.g is not self._slot_pending:  # else the fused kernel wrote row t already
-            self.g_hist[:, :, t] = pred.g
+        in_place = pred.g is self._slot_pending  # the fused kernel wrote row t already
         self._slot_pending = None
+        if in_place and (self.probes is None or pred.pg is not None):
+            self._observe_fused(pred, y)
+            return
+        if not in_place:
+            self.g_hist[:, :, t] = pred.g
         dinv2 = 1.0 / (1.0 + pred.quad)  # 1 / d^2, (G, B)
         resid = y - pred.mean  # (G, B, M)
         self.dinv2_hist[..., t] = dinv2
@@ -275,6 +279,23 @@ class TrackedPosterior:
             # beta probes^T u = (resid / d)(probes^T g / d) = zeta probes^T g
             self.mean_acc += (zeta.unsqueeze(-1) * mean_pg).sum(-2)
             self.cov_acc += pg[..., M * K :].square() * dinv2.unsqueeze(-1)
+        self.steps = t + 1
+
+    def _observe_fused(self, pred: Prediction, y: Tensor) -> None:
+        """The rest of :meth:`observe` (row t is in place) by :func:`kernels.observe_step`."""
+        G, B, M, H, t = self.num_groups, self.batch, self.num_targets, self.capacity, self.steps
+        N = G * B
+        kw64 = {"dtype": torch.float64, "device": self.device}
+        if self.probes is None:
+            pg = mean_acc = cov_acc = torch.empty(N, 0, **kw64)
+        else:
+            pg, mean_acc, cov_acc = pred.pg, self.mean_acc, self.cov_acc
+        kernels.observe_step(
+            self.dinv2_hist.view(N, H).numpy(), self.zeta_hist.view(N, H, M).numpy(), t,
+            pred.quad.reshape(N).numpy(), pred.mean.reshape(N, M).numpy(),
+            y.to(torch.float64).contiguous().view(N, M).numpy(), pg.reshape(N, -1).numpy(),
+            mean_acc.view(N, -1).numpy(), cov_acc.view(N, -1).numpy(),
+        )  # fmt: skip
         self.steps = t + 1
 
     @property

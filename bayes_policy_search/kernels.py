@@ -85,17 +85,42 @@ def _history_step(hist, dinv2, zeta, t, psi, mean, quad, g, probes, pg, batch): 
     return max_quad0
 
 
+def _observe_step(dinv2, zeta, t, quad, mean, y, pg, mean_acc, cov_acc):  # pragma: no cover
+    """The bookkeeping of an update, in place, for each particle ``n``: ``d^-2 = 1 / (1 +
+    quad[n])`` into ``dinv2[n, t]``, ``z_m = (y[n, m] - mean[n, m]) d^-2`` into ``zeta[n, t]``
+    and, with ``K = mean_acc.shape[1] > 0``, the embedding statistics ``mean_acc[n, k] += sum_m
+    z_m pg[n, m K + k]`` and ``cov_acc[n, k] += pg[n, M K + k]^2 d^-2``.
+
+    Shapes: ``dinv2 (N, H)`` in the history dtype; ``zeta (N, H, M)``, ``quad (N,)``, ``mean`` and
+    ``y (N, M)``, ``pg (N, M K + K)``, ``mean_acc`` and ``cov_acc (N, K)`` float64.
+    """
+    N, M = mean.shape
+    K = mean_acc.shape[1]
+    for n in range(N):
+        d2 = 1.0 / (1.0 + quad[n])
+        dinv2[n, t] = d2
+        for m in range(M):
+            zeta[n, t, m] = (y[n, m] - mean[n, m]) * d2
+        for k in range(K):
+            acc = 0.0
+            for m in range(M):
+                acc += zeta[n, t, m] * pg[n, m * K + k]
+            mean_acc[n, k] += acc
+            c = pg[n, M * K + k]
+            cov_acc[n, k] += c * c * d2
+
+
 if AVAILABLE:
-    history_step = numba.njit(fastmath=_FASTMATH, boundscheck=False, cache=True, nogil=True)(
-        _history_step
-    )
+    _jit = numba.njit(fastmath=_FASTMATH, boundscheck=False, cache=True, nogil=True)
+    history_step = _jit(_history_step)
+    observe_step = _jit(_observe_step)
 else:  # pragma: no cover
-    history_step = None
+    history_step = observe_step = None
 
 
 def warm_up() -> None:
-    """Compile :func:`history_step` for both history dtypes now (it compiles on first use
-    otherwise, inside the first timed generation)."""
+    """Compile :func:`history_step` and :func:`observe_step` for both history dtypes now (they
+    compile on first use otherwise, inside the first timed generation)."""
     if not AVAILABLE:
         return
     for dtype in (np.float64, np.float32):
@@ -105,4 +130,9 @@ def warm_up() -> None:
             history_step(
                 hist, np.zeros((2, 3), dtype), np.zeros((2, 3, 1)), 1, np.zeros((2, 2)),
                 np.zeros((2, 1)), np.zeros(2), g, np.zeros((1, 1, 2)), np.zeros((2, 1)), 2,
+            )  # fmt: skip
+        for k in (0, 1):  # without and with the embedding statistics
+            observe_step(
+                np.zeros((2, 3), dtype), np.zeros((2, 3, 1)), 1, np.zeros(2), np.zeros((2, 1)),
+                np.zeros((2, 1)), np.zeros((2, 2 * k)), np.zeros((2, k)), np.zeros((2, k)),
             )  # fmt: skip
