@@ -1,22 +1,25 @@
-"""Fused CPU kernel for one tracked rollout step's belief-history products.
+"""Fused CPU kernels for one tracked rollout step: the fast twin of
+:meth:`bayes_policy_search.belief.TrackedPosterior.predict` and ``observe`` (thesis eq. 3.3,
+BayesUpdate, in the whitened Sherman-Morrison form documented in :mod:`bayes_policy_search.belief`;
+the torch ops there are the reference, and tests hold these kernels to them).
 
-:meth:`bayes_policy_search.belief.TrackedPosterior.predict` needs, for every particle with
-history rows ``g_1 .. g_t`` (unnormalised Sherman-Morrison rows, see
-:mod:`bayes_policy_search.belief`) and a new whitened feature vector ``psi``:
+``predict`` needs, for every particle with history rows ``g_1 .. g_t`` and a new whitened
+feature vector ``psi``:
 
     k_j = g_j^T psi,   a_j = k_j / d_j^2,
     quad = |psi|^2 - sum_j k_j a_j,   mean += sum_j k_j zeta_j,   g = psi - sum_j a_j g_j,
 
 and the belief embedding needs ``probes^T g``. In batched torch ops that is two passes over
-the ``t x D`` history of every particle (a ``bmm`` for ``k``, a ``baddbmm`` for ``g``) and
-about ten more small ops, per model and step. :func:`history_step` does it all in one call,
-row by row: each row is read once and used for its dot product and, still in L1, for its
-axpy. The torch path in ``TrackedPosterior.predict`` is the reference (and the path on other
-devices); tests check one against the other. BENCHMARKS.md has what it gains, and why not more.
+the ``t x D`` history of every particle (a ``bmm`` for ``k``, a ``baddbmm`` for ``g``), a
+strided copy of ``g`` into the history and two dozen more small ops, per model and step.
+:func:`history_step` does the products in one call, row by row (each row is read once and used
+for its dot product and, still in L1, for its axpy), and writes ``g`` into its history row;
+:func:`observe_step` does the rest of the update (``1 / d^2``, ``zeta``, the embedding
+statistics) in a second. BENCHMARKS.md has what they gain, and why not more.
 
-numba compiles the kernel on first use (about a second per history dtype; cached on disk where
+numba compiles the kernels on first use (about a second per history dtype; cached on disk where
 the package directory is writable). Without numba (:data:`AVAILABLE` False) the torch path is
-used. The kernel runs on one thread, so ``kernel="auto"`` takes it only when torch does too.
+used. The kernels run on one thread, so ``kernel="auto"`` takes them only when torch does too.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ except ImportError:  # pragma: no cover - numba is a dependency; this keeps odd 
     numba = None
 
 AVAILABLE = numba is not None
-"""Whether the fused kernel can run (numba is importable)."""
+"""Whether the fused kernels can run (numba is importable)."""
 
 # reassociation lets LLVM vectorise the length-D loops (the dot products); results differ from
 # the torch path by round-off only
