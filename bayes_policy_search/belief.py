@@ -222,6 +222,12 @@ class TrackedPosterior:
         G, B, D, M = self.num_groups, self.batch, self.num_features, self.num_targets
         N, H = G * B, self.capacity
         kw64 = {"dtype": torch.float64, "device": self.device}
+        # the kernel trusts its shapes (no bounds checks): say what is wrong here instead
+        if psi.shape != (G, B, D) or mean.shape != (G, B, M):
+            raise ValueError(
+                f"features must be psi ({G}, {B}, {D}) and mean ({G}, {B}, {M}) (G, B, D / M), "
+                f"received {tuple(psi.shape)} and {tuple(mean.shape)}: use features(x)"
+            )
         psi = psi.contiguous()
         mean = mean.clone(memory_format=torch.contiguous_format)
         quad = torch.empty(G, B, **kw64)
@@ -286,6 +292,8 @@ class TrackedPosterior:
         G, B, M, H, t = self.num_groups, self.batch, self.num_targets, self.capacity, self.steps
         N = G * B
         kw64 = {"dtype": torch.float64, "device": self.device}
+        if y.shape != (G, B, M):
+            raise ValueError(f"y must be ({G}, {B}, {M}) (G, B, M), received {tuple(y.shape)}")
         if self.probes is None:
             pg = mean_acc = cov_acc = torch.empty(N, 0, **kw64)
         else:
@@ -340,7 +348,7 @@ def resolve_kernel(kernel: str, device: torch.device | str) -> str:
         raise ValueError(f"kernel='fused' cannot run: {why}; use kernel='torch' or 'auto'")
     if kernel == "auto":
         # the kernel runs on one thread; with more, torch's threaded products were faster
-        # (Pendulum, 2 threads, quiet machine: 162 ms against 204 ms a generation; BENCHMARKS.md)
+        # (Pendulum, 2 threads, quiet machine: 162 ms against 186 ms a generation; BENCHMARKS.md)
         one_thread = torch.get_num_threads() == 1
         return "fused" if cpu and kernels.AVAILABLE and one_thread else "torch"
     return kernel

@@ -104,10 +104,10 @@ class BPSConfig:
     rollout_dtype: str = "float64"
     """dtype of the belief histories in imagined rollouts (the memory-bound part); features,
     means, variances, states and returns are float64 either way, and fits are always float64.
-    float32 makes a Pendulum generation about 1.15x faster (1.3x with the torch-ops kernel;
-    BENCHMARKS.md) and falls back to float64 where it is not trusted
-    (belief.FLOAT32_MAX_PRIOR_QUAD), but in our runs it changed learning by more than seed noise
-    on MountainCar (README, Results), so float64 is the default"""
+    float32 makes a Pendulum generation a little faster (BENCHMARKS.md: 136 against 144 ms with
+    the fused kernels, 154 against 186 ms with torch ops) and falls back to float64 where it is
+    not trusted (belief.FLOAT32_MAX_PRIOR_QUAD), but in our runs it changed learning by more than
+    seed noise on MountainCar (README, Results), so float64 is the default"""
     keep_incumbent: bool = True
     """after CMA-ES, re-evaluate its choice and the previous epoch's policy on fresh common
     random numbers (``eval_particles`` particles, ``incumbent_horizon`` steps) under the newly

@@ -17,7 +17,7 @@ for its dot product and, still in L1, for its axpy), and writes ``g`` into its h
 :func:`observe_step` does the rest of the update (``1 / d^2``, ``zeta``, the embedding
 statistics) in a second. BENCHMARKS.md has what they gain, and why not more.
 
-numba compiles the kernels on first use (about a second per history dtype; cached on disk where
+numba compiles the kernels on first use (3.4 s for all signatures here; cached on disk where
 the package directory is writable). Without numba (:data:`AVAILABLE` False) the torch path is
 used. The kernels run on one thread, so ``kernel="auto"`` takes them only when torch does too.
 """

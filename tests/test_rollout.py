@@ -296,6 +296,17 @@ def test_fused_kernel_two_predictions_before_an_update_keep_their_own_rows():
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
+def test_fused_kernel_names_wrong_shapes_before_the_kernel_sees_them():
+    dyn, _rew = _fitted_models()
+    tp = TrackedPosterior(dyn, 4, capacity=2, kernel="fused")
+    feats = tp.features(torch.zeros(4, S + A, dtype=f64))
+    with pytest.raises(ValueError, match="features must be psi"):
+        tp.predict(feats._replace(psi=feats.psi[:, :3]))
+    pred = tp.predict(feats)
+    with pytest.raises(ValueError, match="y must be"):
+        tp.observe(pred, torch.zeros(dyn.num_groups, 3, 1, dtype=f64))
+
+
 def test_auto_kernel_is_fused_on_one_cpu_thread_only():
     from bayes_policy_search.belief import resolve_kernel
 
