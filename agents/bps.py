@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from bayes_policy_search.belief import BeliefEmbedding, DenseBelief
-from bayes_policy_search.config import BPSConfig, thesis_config
+from bayes_policy_search.config import BPSConfig, RewardPrior, thesis_config
 from bayes_policy_search.envs import (
     ShapedRewardWrapper,
     check_env_spaces,
@@ -124,33 +124,10 @@ class BayesPolicySearchAgent:
             seed=self.seed,
         )
         self.reward_model: BLRRegressor | None = None
+        # the hand-set reward prior, until an observed reward rejects it (reward_prior_check)
+        self._reward_prior_rejected = False
         if config.reward == "learned":
-            r_in = S + A + (S if config.reward_inputs == "sas" else 0)
-            prior = config.reward_prior
-            # hand-set hyperparameters are in raw reward units: no target standardisation, and
-            # the regressor's own noise floor (the config's is for standardised units)
-            if prior is None:
-                extra = {
-                    "noise_std_floor": config.noise_std_floor,
-                    "max_lengthscale": config.max_lengthscale,
-                    "max_snr": config.max_snr,
-                }
-            else:
-                extra = {
-                    "lengthscale": prior.lengthscale,
-                    "signal_std": prior.signal_std,
-                    "noise_std": prior.noise_std,
-                    "prior_std": prior.prior_std,
-                    "normalize_targets": False,
-                }
-            self.reward_model = BLRRegressor(
-                r_in,
-                1,
-                config.reward_features,
-                kernel=config.kernel,
-                seed=self.seed + 1,
-                **extra,
-            )
+            self.reward_model = self._make_reward_model(config.reward_prior)
         self.belief_dim = (config.belief_dim or S) if config.belief_input else 0
         low = torch.as_tensor(env.action_space.low, dtype=torch.float64)
         high = torch.as_tensor(env.action_space.high, dtype=torch.float64)
@@ -331,6 +308,46 @@ class BayesPolicySearchAgent:
         cat = {k: torch.as_tensor(np.concatenate(v, 0)) for k, v in self.data.items()}
         return cat["obs"], cat["act"], cat["rew"], cat["next"]
 
+    def _make_reward_model(self, prior: RewardPrior | None) -> BLRRegressor:
+        """The learned reward regressor: hand-set hyperparameters (``prior``) or LML-fitted."""
+        c = self.config
+        S, A = self.dynamics.out_dim, self.dynamics.in_dim - self.dynamics.out_dim
+        r_in = S + A + (S if c.reward_inputs == "sas" else 0)
+        # hand-set hyperparameters are in raw reward units: no target standardisation, and
+        # the regressor's own noise floor (the config's is for standardised units)
+        if prior is None:
+            extra = {
+                "noise_std_floor": c.noise_std_floor,
+                "max_lengthscale": c.max_lengthscale,
+                "max_snr": c.max_snr,
+            }
+        else:
+            extra = {
+                "lengthscale": prior.lengthscale,
+                "signal_std": prior.signal_std,
+                "noise_std": prior.noise_std,
+                "prior_std": prior.prior_std,
+                "normalize_targets": False,
+            }
+        return BLRRegressor(
+            r_in, 1, c.reward_features, kernel=c.kernel, seed=self.seed + 1, **extra
+        )
+
+    def _check_reward_prior(self, xr: Tensor, rew: Tensor) -> float:
+        """Largest standardised residual ``|r - m(x)| / sd(x)`` (predictive sd, noise
+        included) of the observed rewards under the hand-set reward model just fitted.
+
+        Beyond ``config.reward_prior_check`` the data reject the hand-set prior, and from then
+        on the reward hyperparameters are fitted by LML. On MountainCar the hand-set prior
+        (length-scale 1 on standardised inputs) cannot represent the goal's step: fitted on
+        the first success it predicts +14 at the +100 goal transitions and swings to +-62
+        elsewhere, where the LML fit on the same data predicts +87 at the goal and stays
+        within +-4 away from it (results/oneoff/mountaincar_reward_fit.py, output beside it).
+        Not in the thesis, whose seed code keeps the hand-set values.
+        """
+        mean, var = self.reward_model.predict(xr)
+        return float(((rew - mean[:, 0]).abs() / var[:, 0].sqrt()).max())
+
     def fit_models(self) -> dict[str, float]:
         """Algorithm 2 line 4: fit dynamics (and reward) models on all data."""
         obs, act, rew, nxt = self._dataset()
@@ -342,13 +359,23 @@ class BayesPolicySearchAgent:
         }
         if self.reward_model is not None:
             xr = x if self.config.reward_inputs == "sa" else torch.cat([x, nxt], -1)
-            fit_hp = self.config.reward_prior is None
+            c = self.config
+            hand_set = c.reward_prior is not None and not self._reward_prior_rejected
             out["model/reward_nll"] = self.reward_model.fit(
-                xr,
-                rew.unsqueeze(-1),
-                fit_hyperparameters=fit_hp,
-                iterations=self.config.fit_iterations,
-            ).nll_per_point
+                xr, rew.unsqueeze(-1), fit_hyperparameters=not hand_set,
+                iterations=c.fit_iterations,
+            ).nll_per_point  # fmt: skip
+            if hand_set and c.reward_prior_check is not None:
+                z = self._check_reward_prior(xr, rew)
+                out["model/reward_prior_max_residual"] = z
+                if z > c.reward_prior_check:
+                    self._reward_prior_rejected = True
+                    self.reward_model = self._make_reward_model(None)
+                    out["model/reward_nll"] = self.reward_model.fit(
+                        xr, rew.unsqueeze(-1), iterations=c.fit_iterations
+                    ).nll_per_point
+            if c.reward_prior is not None:
+                out["model/reward_prior_rejected"] = float(self._reward_prior_rejected)
         self.policy_input_normalization(obs)
         self._fitted = True
         return out
@@ -620,6 +647,7 @@ class BayesPolicySearchAgent:
             "config": self.config.to_dict(),
             "num_episodes": self.num_episodes,
             "fitted": self._fitted,
+            "reward_prior_rejected": self._reward_prior_rejected,
             "dynamics": self.dynamics.state_dict(),
             "reward_model": None if self.reward_model is None else self.reward_model.state_dict(),
             "policy": self.policy.state_dict(),
@@ -661,6 +689,9 @@ class BayesPolicySearchAgent:
         )
         agent.dynamics.load_state_dict(state["dynamics"])
         if agent.reward_model is not None:
+            if state.get("reward_prior_rejected", False):
+                agent._reward_prior_rejected = True
+                agent.reward_model = agent._make_reward_model(None)
             agent.reward_model.load_state_dict(state["reward_model"])
         agent.policy.load_state_dict(state["policy"])
         agent.data = {k: [t.numpy() for t in v] for k, v in state["data"].items()}

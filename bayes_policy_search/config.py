@@ -91,6 +91,11 @@ class BPSConfig:
     """sample imagined rewards from the reward predictive (seed code) instead of its mean"""
     reward_prior: RewardPrior | None = None
     """hand-set reward hyperparameters (None: fit them by LML)"""
+    reward_prior_check: float | None = None
+    """with a ``reward_prior``: once an observed reward lies more than this many predictive
+    standard deviations from the hand-set model fitted on all data, the data have rejected the
+    prior, and from then on the reward hyperparameters are fitted by LML (None: keep the
+    hand-set ones, as the thesis's seed code). Not in the thesis; README, Results"""
     belief_tracking: bool = True
     """update each particle's posterior at every imagined step (thesis eq. 3.3)"""
     belief_input: bool = True
@@ -189,6 +194,15 @@ class BPSConfig:
             )
         if not isinstance(self.restarts, int) or self.restarts < 0:
             raise ValueError(f"restarts must be an integer >= 0, received {self.restarts!r}")
+        if self.reward_prior_check is not None and not (
+            isinstance(self.reward_prior_check, (int, float))
+            and math.isfinite(self.reward_prior_check)
+            and self.reward_prior_check > 0
+        ):
+            raise ValueError(
+                f"reward_prior_check must be a finite number > 0 (predictive standard "
+                f"deviations) or None, received {self.reward_prior_check!r}"
+            )
         for name, v in (("max_lengthscale", self.max_lengthscale), ("max_snr", self.max_snr)):
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 1):
                 raise ValueError(f"{name} must be a finite number > 1 or None, received {v!r}")
