@@ -405,3 +405,57 @@ def test_lockstep_episodes_end_separately():
         np.testing.assert_allclose(ep.observations, ref.observations, rtol=1e-10)
     with pytest.raises(ValueError, match="distinct envs"):
         run_episodes_lockstep([envs[0], envs[0]], agent, seeds=[1, 2])
+
+
+def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_prior(tmp_path):
+    env_id = "MountainCarContinuous-v0"
+    agent = BayesPolicySearchAgent(
+        env_id, tiny(env_id, eval_episodes=0, reward_prior_check=5.0), seed=0
+    )
+    agent.learn(1)  # the random episode: rewards -0.1 a^2, well inside the hand-set prior
+    out = agent.fit_models()
+    assert out["model/reward_prior_rejected"] == 0.0
+    assert out["model/reward_prior_max_residual"] < 1.0
+    assert not agent.reward_model.normalize_targets  # still the hand-set, raw-unit model
+    hand_set_ls = agent.reward_model.features.log_lengthscale.detach().clone()
+
+    # the slow version of the residual: one point at a time
+    obs, act, rew, nxt = agent._dataset()
+    xr = torch.cat([obs, act, nxt], -1)
+    slow = 0.0
+    for i in range(len(rew)):
+        m, v = agent.reward_model.predict(xr[i : i + 1])
+        slow = max(slow, abs(float(rew[i] - m[0, 0])) / math.sqrt(float(v[0, 0])))
+    assert out["model/reward_prior_max_residual"] == pytest.approx(slow, rel=1e-9)
+
+    # a goal transition (+100) the hand-set model cannot explain
+    for key, value in (("obs", obs[-1:]), ("act", act[-1:]), ("next", nxt[-1:])):
+        agent.data[key].append(value.numpy())
+    agent.data["rew"].append(np.array([100.0]))
+    out = agent.fit_models()
+    assert out["model/reward_prior_max_residual"] > 5.0
+    assert out["model/reward_prior_rejected"] == 1.0
+    assert agent.reward_model.normalize_targets  # LML-fitted, standardised targets
+    assert not torch.equal(agent.reward_model.features.log_lengthscale.detach(), hand_set_ls)
+    assert "model/reward_prior_max_residual" not in agent.fit_models()  # stays rejected
+
+    agent.save(tmp_path / "agent.pt")
+    loaded = BayesPolicySearchAgent.load(tmp_path / "agent.pt")
+    assert loaded._reward_prior_rejected and loaded.reward_model.normalize_targets
+    torch.testing.assert_close(loaded.reward_model.predict(xr), agent.reward_model.predict(xr))
+
+    # off (None, the default) keeps the hand-set hyperparameters whatever the data
+    agent = BayesPolicySearchAgent(env_id, tiny(env_id, eval_episodes=0), seed=0)
+    agent.learn(1)
+    for key, value in (("obs", obs[-1:]), ("act", act[-1:]), ("next", nxt[-1:])):
+        agent.data[key].append(value.numpy())
+    agent.data["rew"].append(np.array([100.0]))
+    out = agent.fit_models()
+    assert "model/reward_prior_max_residual" not in out
+    assert out["model/reward_prior_rejected"] == 0.0 and not agent.reward_model.normalize_targets
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), float("inf"), "5"])
+def test_bad_reward_prior_check(value):
+    with pytest.raises(ValueError, match="reward_prior_check"):
+        thesis_config("MountainCarContinuous-v0", reward_prior_check=value)
