@@ -340,9 +340,10 @@ class BayesPolicySearchAgent:
         Beyond ``config.reward_prior_check`` the data reject the hand-set prior, and from then
         on the reward hyperparameters are fitted by LML. On MountainCar the hand-set prior
         (length-scale 1 on standardised inputs) cannot represent the goal's step: fitted on
-        the first success it predicts +14 at the +100 goal transitions and swings to +-62
-        elsewhere, where the LML fit on the same data predicts +87 at the goal and stays
-        within +-4 away from it (results/oneoff/mountaincar_reward_fit.py, output beside it).
+        seed 2's first success it predicts +14 at the +100 goal transitions, -13 on average
+        over the five steps before them, and swings to +-62 at x < 0; the LML fit on the same
+        data predicts +87 at the goal and stays within +-4 at x < 0
+        (results/oneoff/mountaincar_reward_fit.py, output beside it).
         Not in the thesis, whose seed code keeps the hand-set values.
         """
         mean, var = self.reward_model.predict(xr)
