@@ -410,8 +410,9 @@ def test_lockstep_episodes_end_separately():
 def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_prior(tmp_path):
     env_id = "MountainCarContinuous-v0"
     agent = BayesPolicySearchAgent(
-        env_id, tiny(env_id, eval_episodes=0, reward_prior_check=5.0), seed=0
-    )
+        env_id, tiny(env_id, eval_episodes=0), seed=0
+    )  # reward_prior_check=5, the default
+    assert agent.config.reward_prior_check == 5.0
     agent.learn(1)  # the random episode: rewards -0.1 a^2, well inside the hand-set prior
     out = agent.fit_models()
     assert out["model/reward_prior_rejected"] == 0.0
@@ -444,8 +445,10 @@ def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_p
     assert loaded._reward_prior_rejected and loaded.reward_model.normalize_targets
     torch.testing.assert_close(loaded.reward_model.predict(xr), agent.reward_model.predict(xr))
 
-    # off (None, the default) keeps the hand-set hyperparameters whatever the data
-    agent = BayesPolicySearchAgent(env_id, tiny(env_id, eval_episodes=0), seed=0)
+    # off (None) keeps the hand-set hyperparameters whatever the data
+    agent = BayesPolicySearchAgent(
+        env_id, tiny(env_id, eval_episodes=0, reward_prior_check=None), seed=0
+    )
     agent.learn(1)
     for key, value in (("obs", obs[-1:]), ("act", act[-1:]), ("next", nxt[-1:])):
         agent.data[key].append(value.numpy())
