@@ -13,7 +13,8 @@ from bayes_policy_search.optim.cmaes import CMAESConfig
 
 @dataclass(frozen=True)
 class RewardPrior:
-    """Hand-set hyperparameters for the learned reward model (no LML fit), in raw units.
+    """Hand-set hyperparameters for the learned reward model (no LML fit), in raw units, until
+    the data reject them (``BPSConfig.reward_prior_check``).
 
     Used where the LML fit is known to mislead: fitted on data that never saw the goal, the
     reward model is confident the goal pays nothing (MountainCar, DESIGN.md "Belief tracking").

@@ -70,6 +70,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="dtype of the belief histories in imagined rollouts (default float64)",
     )
     p.add_argument(
+        "--reward-prior-check",
+        type=float,
+        metavar="K",
+        help="with a hand-set reward prior (MountainCar): fit the reward hyperparameters by "
+        "LML once an observed reward lies more than K predictive sds from it (default 5)",
+    )
+    p.add_argument(
+        "--no-reward-prior-check",
+        action="store_true",
+        help="keep a hand-set reward prior whatever the data (the thesis's seed code)",
+    )
+    p.add_argument(
         "--imagined-termination",
         action="store_true",
         help="end imagined particles at the env's known termination (e.g. MountainCar's goal)",
@@ -129,6 +141,12 @@ def build_config(args: argparse.Namespace):
         overrides["belief_tracking"] = False
     if args.no_belief_input:
         overrides["belief_input"] = False
+    if args.reward_prior_check is not None and args.no_reward_prior_check:
+        raise ValueError("--reward-prior-check and --no-reward-prior-check exclude each other")
+    if args.reward_prior_check is not None:
+        overrides["reward_prior_check"] = args.reward_prior_check
+    if args.no_reward_prior_check:
+        overrides["reward_prior_check"] = None
     config = thesis_config(args.env, **overrides)
     cm = {"popsize": args.popsize, "generations": args.generations, "sigma0": args.sigma0}
     cm = {k: v for k, v in cm.items() if v is not None}

@@ -462,3 +462,25 @@ def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_p
 def test_bad_reward_prior_check(value):
     with pytest.raises(ValueError, match="reward_prior_check"):
         thesis_config("MountainCarContinuous-v0", reward_prior_check=value)
+
+
+def test_train_script_reward_prior_check_flags():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    mc = ["--env", "MountainCarContinuous-v0"]
+    assert train.build_config(train.parse_args(mc)).reward_prior_check == 5.0
+    cfg = train.build_config(train.parse_args([*mc, "--reward-prior-check", "3"]))
+    assert cfg.reward_prior_check == 3.0
+    assert (
+        train.build_config(train.parse_args([*mc, "--no-reward-prior-check"])).reward_prior_check
+        is None
+    )
+    with pytest.raises(ValueError, match="exclude each other"):
+        train.build_config(
+            train.parse_args([*mc, "--reward-prior-check", "3", "--no-reward-prior-check"])
+        )
+    with pytest.raises(ValueError, match="reward_prior_check"):
+        train.build_config(train.parse_args([*mc, "--reward-prior-check", "0"]))
