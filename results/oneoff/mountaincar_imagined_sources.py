@@ -4,7 +4,9 @@ hyperparameters are LML-fitted (reward_prior_check, the default)?
 After each policy search, the chosen policy is rolled out in imagination (the agent's engine,
 100 particles from reset start states, H = 120) and its discounted imagined reward is split
 by where the particle is when it earns it: past the goal (x >= 0.45, states real episodes
-never record, because they end there) or not.
+never record, because they end there) or not. The one-off's own start-state draws use the
+agent's generator, so its episodes after the first policy search differ from those of the
+check_targets.py run of the same seed.
 
     OMP_NUM_THREADS=1 .venv/bin/python results/oneoff/mountaincar_imagined_sources.py SEED EPISODES
 """
