@@ -8,9 +8,11 @@ never record, because they end there) or not. The one-off's own start-state draw
 agent's generator, so its episodes after the first policy search differ from those of the
 check_targets.py run of the same seed.
 
-    OMP_NUM_THREADS=1 .venv/bin/python results/oneoff/mountaincar_imagined_sources.py SEED EPISODES
+    OMP_NUM_THREADS=1 .venv/bin/python results/oneoff/mountaincar_imagined_sources.py SEED EPISODES \
+        [KEY=JSON ...]   # config overrides, e.g. reward_features=150
 """
 
+import json
 import sys
 
 import torch
@@ -20,9 +22,10 @@ from bayes_policy_search.config import thesis_config
 from bayes_policy_search.evaluation import evaluate
 
 seed, episodes = int(sys.argv[1]), int(sys.argv[2])
+overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in sys.argv[3:])}
 torch.set_num_threads(1)
 env_id = "MountainCarContinuous-v0"
-agent = BayesPolicySearchAgent(env_id, thesis_config(env_id, episodes=episodes), seed=seed)
+agent = BayesPolicySearchAgent(env_id, thesis_config(env_id, episodes=episodes, **overrides), seed=seed)
 agent.learn(agent.config.random_episodes)
 while agent.num_episodes < episodes:
     agent.learn(agent.num_episodes + 1)
