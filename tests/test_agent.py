@@ -407,6 +407,13 @@ def test_lockstep_episodes_end_separately():
         run_episodes_lockstep([envs[0], envs[0]], agent, seeds=[1, 2])
 
 
+def _add_transition(agent, obs, act, rew, nxt):
+    """One more real transition in the agent's data, as a one-step episode."""
+    for key, value in (("obs", obs), ("act", act), ("next", nxt)):
+        agent.data[key].append(value.numpy()[None])
+    agent.data["rew"].append(np.array([rew]))
+
+
 def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_prior(tmp_path):
     env_id = "MountainCarContinuous-v0"
     agent = BayesPolicySearchAgent(
@@ -430,9 +437,7 @@ def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_p
     assert out["model/reward_prior_max_residual"] == pytest.approx(slow, rel=1e-9)
 
     # a goal transition (+100) the hand-set model cannot explain
-    for key, value in (("obs", obs[-1:]), ("act", act[-1:]), ("next", nxt[-1:])):
-        agent.data[key].append(value.numpy())
-    agent.data["rew"].append(np.array([100.0]))
+    _add_transition(agent, obs[-1], act[-1], 100.0, nxt[-1])
     out = agent.fit_models()
     assert out["model/reward_prior_max_residual"] > 5.0
     assert out["model/reward_prior_rejected"] == 1.0
@@ -450,9 +455,7 @@ def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_p
         env_id, tiny(env_id, eval_episodes=0, reward_prior_check=None), seed=0
     )
     agent.learn(1)
-    for key, value in (("obs", obs[-1:]), ("act", act[-1:]), ("next", nxt[-1:])):
-        agent.data[key].append(value.numpy())
-    agent.data["rew"].append(np.array([100.0]))
+    _add_transition(agent, obs[-1], act[-1], 100.0, nxt[-1])
     out = agent.fit_models()
     assert "model/reward_prior_max_residual" not in out
     assert out["model/reward_prior_rejected"] == 0.0 and not agent.reward_model.normalize_targets
