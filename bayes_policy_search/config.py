@@ -198,6 +198,7 @@ class BPSConfig:
             raise ValueError(f"restarts must be an integer >= 0, received {self.restarts!r}")
         if self.reward_prior_check is not None and not (
             isinstance(self.reward_prior_check, (int, float))
+            and not isinstance(self.reward_prior_check, bool)
             and math.isfinite(self.reward_prior_check)
             and self.reward_prior_check > 0
         ):

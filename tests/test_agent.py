@@ -461,7 +461,7 @@ def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_p
     assert out["model/reward_prior_rejected"] == 0.0 and not agent.reward_model.normalize_targets
 
 
-@pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), float("inf"), "5"])
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), float("inf"), "5", True])
 def test_bad_reward_prior_check(value):
     with pytest.raises(ValueError, match="reward_prior_check"):
         thesis_config("MountainCarContinuous-v0", reward_prior_check=value)
