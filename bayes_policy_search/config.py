@@ -96,8 +96,8 @@ class BPSConfig:
     """with a ``reward_prior``: once an observed reward lies more than this many predictive
     standard deviations from the hand-set model fitted on all data, the data have rejected the
     prior, and from then on the reward hyperparameters are fitted by LML (None: keep the
-    hand-set ones, as the thesis's seed code). Not in the thesis. On MountainCar, seeds 0-14:
-    reach 12 / 15 and stays 9 / 15, against 10 / 15 and 4 / 15 without it (README, Results)"""
+    hand-set ones, as the thesis's seed code). Not in the thesis. On MountainCar, seeds 0-19:
+    reach 16 / 20 and stays 11 / 20, against 13 / 20 and 6 / 20 without it (README, Results)"""
     belief_tracking: bool = True
     """update each particle's posterior at every imagined step (thesis eq. 3.3)"""
     belief_input: bool = True
