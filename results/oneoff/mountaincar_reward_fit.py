@@ -22,7 +22,10 @@ from bayes_policy_search.models.regressor import BLRRegressor
 seed, episodes = int(sys.argv[1]), int(sys.argv[2])
 torch.set_num_threads(1)
 env_id = "MountainCarContinuous-v0"
-agent = BayesPolicySearchAgent(env_id, thesis_config(env_id, episodes=episodes), seed=seed)
+# the hand-set prior throughout (it ran before reward_prior_check existed as a default): the
+# first row is the hand-set model
+config = thesis_config(env_id, episodes=episodes, reward_prior_check=None)
+agent = BayesPolicySearchAgent(env_id, config, seed=seed)
 agent.learn()
 print("eval per episode:", [round(h["eval/mean_return"]) for h in agent.history])
 obs, act, rew, nxt = agent._dataset()
