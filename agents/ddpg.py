@@ -21,9 +21,11 @@ from stable_baselines3 import DDPG
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
-from bayes_policy_search.envs import ShapedRewardWrapper, check_env_spaces, get_env_spec, make_env
+from bayes_policy_search.envs import check_env_spaces
 from bayes_policy_search.evaluation import evaluate
 from bayes_policy_search.logger import Logger
+from bayes_policy_search.tasks import Task, resolve_task
+from bayes_policy_search.validation import as_device
 
 
 @dataclass(frozen=True)
@@ -117,19 +119,29 @@ class DDPGAgent:
 
     def __init__(
         self,
-        env: str | gymnasium.Env,
+        env: str | Task | gymnasium.Env,
         config: DDPGConfig | None = None,
         *,
         seed: int = 0,
         device: str = "cpu",
         tensorboard_log: str | os.PathLike | None = None,
         callback: Any = None,
+        eval_env: gymnasium.Env | None = None,
     ) -> None:
-        env_id = env if isinstance(env, str) else (env.spec.id if env.spec else "custom")
-        self.env_id = env_id
-        self.env = self._make(env)
-        self.eval_env = self._make(env_id) if isinstance(env, str) else self.env
+        self.task, self.env = resolve_task(env, {})
+        env_id = self.env_id = self.task.env_id
+        if eval_env is None:
+            if not self.task.can_make_env:
+                raise ValueError(
+                    f"DDPG needs an evaluation env apart from its training env, and {env_id!r} "
+                    f"cannot be rebuilt: pass eval_env= (a separate instance of the env)"
+                )
+            eval_env = self.task.make_env()
+        elif eval_env is self.env or getattr(eval_env, "unwrapped", None) is self.env.unwrapped:
+            raise ValueError("eval_env must be a separate env instance, not the training env")
+        self.eval_env = self.task.wrap(eval_env)
         check_env_spaces(self.env)
+        device = str(as_device(device))
         self.config = config or ZOO_CONFIGS.get(env_id, DDPGConfig())
         self.seed, self.callback = int(seed), callback
         c = self.config
@@ -159,14 +171,6 @@ class DDPGAgent:
         self.history: list[dict[str, Any]] = []
         self.logger = Logger(tensorboard_log) if tensorboard_log is not None else None
 
-    @staticmethod
-    def _make(env: str | gymnasium.Env) -> gymnasium.Env:
-        if not isinstance(env, str):
-            return env
-        spec = get_env_spec(env)
-        made = make_env(env)
-        return ShapedRewardWrapper(made, spec.reward_fn) if spec.shaped else made
-
     def learn(self, episodes: int | None = None, total_timesteps: int | None = None) -> DDPGAgent:
         """Train until ``episodes`` training episodes in total (or ``total_timesteps`` more env
         steps; default: the zoo budget)."""
@@ -190,9 +194,11 @@ class DDPGAgent:
         return self.model.predict(observation, state, episode_start, deterministic)
 
     def save(self, path: str | os.PathLike) -> None:
-        """SB3's zip at ``path`` plus ``path.meta.json`` (env id, seed, counters)."""
+        """SB3's zip written to exactly ``path`` plus ``path.meta.json`` (env id, seed,
+        counters)."""
         path = Path(path)
-        self.model.save(os.fspath(path))
+        with open(path, "wb") as f:  # a file object: SB3 adds no ".zip" to the name
+            self.model.save(f)
         meta = {
             "env_id": self.env_id,
             "seed": self.seed,
@@ -207,12 +213,12 @@ class DDPGAgent:
     ) -> DDPGAgent:
         """Rebuild a saved agent. SB3's format uses pickle: load only files you trust."""
         path = Path(path)
-        zip_path = path if path.suffix == ".zip" else Path(os.fspath(path) + ".zip")
         meta_path = Path(os.fspath(path) + ".meta.json")
-        if not zip_path.exists() or not meta_path.exists():
-            raise FileNotFoundError(f"no DDPG checkpoint at {path} (.zip and .meta.json)")
+        if not path.is_file() or not meta_path.is_file():
+            raise FileNotFoundError(f"no DDPG checkpoint at {path} (and {meta_path.name})")
         meta = json.loads(meta_path.read_text())
         agent = cls(env if env is not None else meta["env_id"], seed=meta["seed"], **kwargs)
-        agent.model = DDPG.load(os.fspath(zip_path), env=agent.env, device="cpu")
+        with open(path, "rb") as f:
+            agent.model = DDPG.load(f, env=agent.env, device=agent.model.device)
         agent.num_episodes, agent.env_steps = meta["num_episodes"], meta["env_steps"]
         return agent

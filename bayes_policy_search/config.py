@@ -1,14 +1,14 @@
-"""Frozen configs with the thesis settings per environment (thesis chapter 4, DESIGN.md)."""
+"""Frozen configs of Bayesian policy search; the thesis settings per task are in tasks.py."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from bayes_policy_search.optim.cmaes import CMAESConfig
+from bayes_policy_search.validation import check_fields
 
 
 @dataclass(frozen=True)
@@ -29,13 +29,22 @@ class RewardPrior:
     prior_std: float = 500.0
     """prior std tau of the weights, raw reward units (prior function std ~ tau * sf)"""
 
+    def __post_init__(self) -> None:
+        check_fields(self)
+        for f in dataclasses.fields(self):
+            if getattr(self, f.name) <= 0:
+                raise ValueError(
+                    f"reward_prior.{f.name} must be > 0, received {getattr(self, f.name)}"
+                )
+
 
 @dataclass(frozen=True)
 class BPSConfig:
     """Settings of Bayesian policy search (thesis Algorithm 2)."""
 
-    env_id: str = "Pendulum-v1"
-    """gymnasium id of the task"""
+    env_id: str | None = None
+    """gymnasium id of the task the config is for (None: any); an agent on another env refuses
+    it"""
     episodes: int = 4
     """real episodes in total, the random ones included"""
     random_episodes: int = 1
@@ -48,10 +57,10 @@ class BPSConfig:
     """P, Monte Carlo particles per candidate"""
     gamma: float = 0.995
     """discount of the imagined return"""
-    imagined_termination: bool = False
-    """end imagined particles where the env's known termination function (EnvSpec.terminal_fn,
-    e.g. MountainCar's goal) says the real episode would end; the thesis's rollouts never end
-    (4.2), so a particle at MountainCar's goal keeps collecting the learned +100"""
+    imagined_termination: bool | None = None
+    """end imagined particles where the task's termination function (Task.terminal_fn, e.g.
+    MountainCar's goal) says the real episode would end; the thesis's rollouts never end (4.2).
+    None: on exactly when the user gave a terminal_fn (or the task's settings say so)"""
     visited_starts: float = 0.0
     """fraction of the P start states of the imagined rollouts drawn from the states visited by
     the policy's real episodes so far (random episodes excluded) instead of the reset
@@ -59,35 +68,36 @@ class BPSConfig:
     the reset distribution; eq. 3.2 writes the objective as V(s_t, x_t) from any state s_t of an
     episode. With H = 35 on a 200-step Pendulum episode, reset starts optimise only the first 35
     steps, and a policy can fail after them from starts where the model predicts that failure
-    (results/diagnose_pendulum_seed1.md); visited starts put those later states in the fitness"""
+    (docs/findings.md); visited starts put those later states in the fitness"""
     features: int = 50
     """D, random features per dynamics output"""
     shared_covariance: bool = False
     """one multi-output dynamics model instead of one per output (thesis: pybullet tasks)"""
     delta_targets: bool = True
     """model s' - s instead of s' (the thesis's text and seed code use s'; deltas fit better)"""
-    kernel: str = "se"
+    kernel: Literal["se", "matern12", "matern32", "matern52"] = "se"
     """kernel of the random features: se, matern12, matern32, matern52"""
     fit_iterations: int = 100
     """L-BFGS iterations of the hyperparameter fit per model and epoch"""
     noise_std_floor: float = 1e-2
     """lower bound of fitted noise std (standardised units). On Pendulum's deterministic
-    dynamics the fit drives the noise to any floor; at 1e-3 the fitted posterior is so
-    ill-conditioned that imagined states leave the data and the policy fails (eval -666 vs
-    -164 at 1e-2 after 2 episodes, seed 0)"""
+    dynamics the fit drives the noise to any floor, and a tiny floor leaves the posterior so
+    ill-conditioned that imagined states leave the data"""
     max_lengthscale: float | None = 100.0
     """soft upper bound of fitted length-scales, in input stds (BLRRegressor.
     hyperparameter_penalty; None: LML alone, as the thesis)"""
     max_snr: float | None = 500.0
     """soft upper bound of the fitted signal-to-noise ratio (same penalty; None: no bound).
-    Without the two bounds the Pendulum reward fit of seed 6 ran off to sf = 3e5 and the policy
-    chased +2700 per step the model promised where the true reward is -13"""
-    reward: str = "learned"
-    """learned: a BLR reward model; known: the env's torch reward function"""
+    Without the two bounds the LML fit of Pendulum's reward can run off to a degenerate signal
+    std, whose huge promised rewards the policy then chases"""
+    reward: Literal["auto", "learned", "known"] = "auto"
+    """learned: a BLR reward model; known: the task's torch reward function; auto: known when
+    the user gave a reward_fn, learned otherwise"""
     reward_features: int = 150
     """D of the learned reward model"""
-    reward_inputs: str = "sa"
-    """inputs of the learned reward model: sa = [s, a] (thesis), sas = [s, a, s']"""
+    reward_inputs: Literal["task", "sa", "sas"] = "task"
+    """inputs of the learned reward model: sa = [s, a] (thesis), sas = [s, a, s'], task: what
+    the task says its reward depends on (Task.reward_inputs)"""
     sample_reward: bool = True
     """sample imagined rewards from the reward predictive (seed code) instead of its mean"""
     reward_prior: RewardPrior | None = None
@@ -108,20 +118,18 @@ class BPSConfig:
     """tanh hidden layer sizes of the policy"""
     cmaes: CMAESConfig = field(default_factory=CMAESConfig)
     """CMA-ES settings (sigma0, popsize, generations per epoch, report)"""
-    rollout_dtype: str = "float64"
+    rollout_dtype: Literal["float32", "float64"] = "float64"
     """dtype of the belief histories in imagined rollouts (the memory-bound part); features,
     means, variances, states and returns are float64 either way, and fits are always float64.
-    float32 makes a Pendulum generation a little faster (BENCHMARKS.md: 136 against 144 ms with
-    the fused kernels, 154 against 186 ms with torch ops) and falls back to float64 where it is
-    not trusted (belief.FLOAT32_MAX_PRIOR_QUAD), but in our runs it changed learning by more than
-    seed noise on MountainCar (README, Results), so float64 is the default"""
+    float32 is a little faster (BENCHMARKS.md) and falls back to float64 where it is not
+    trusted (belief.FLOAT32_MAX_PRIOR_QUAD)"""
     keep_incumbent: bool = True
     """after CMA-ES, re-evaluate its choice and the previous epoch's policy on fresh common
     random numbers (``eval_particles`` particles, ``incumbent_horizon`` steps) under the newly
     fitted models and keep the better one; from the second policy search on (the first has
     only the random initial policy to compare with). Not in the thesis: Algorithm 2 always
-    takes the new policy, and a restart at sigma0 = 2 can end an epoch worse than it began
-    (MountainCar fell from 93 to -100 after solving). Measured effects in README, Results"""
+    takes the new policy, and a search restarted at sigma0 = 2 can end an epoch worse than it
+    began"""
     incumbent_margin: float = 0.0
     """with ``keep_incumbent``: the candidate replaces the incumbent only if its imagined return
     beats the incumbent's by more than this many standard errors of the difference (the
@@ -136,87 +144,69 @@ class BPSConfig:
     results (and the incumbent, with ``keep_incumbent``) are then judged like the incumbent
     check and the best is kept. Not in the thesis (one warm-started search per epoch). Each
     costs a full ``cmaes.generations`` budget. Why: one search can settle in a basin whose
-    policies all fail after the H imagined steps (results/oneoff/
-    pendulum_snapshot_selection.py), and a warm start keeps it there"""
+    policies all fail after the H imagined steps, and a warm start keeps it there"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
-    """particles for the logged imagined return of the chosen policy"""
+    """particles of the incumbent and restart checks and of the logged imagined return"""
 
     def __post_init__(self) -> None:
-        checks = [
-            ("episodes", self.episodes, 1),
-            ("random_episodes", self.random_episodes, 1),
-            ("horizon", self.horizon, 1),
-            ("particles", self.particles, 1),
-            ("features", self.features, 1),
-            ("reward_features", self.reward_features, 1),
-            ("fit_iterations", self.fit_iterations, 0),
-            ("eval_episodes", self.eval_episodes, 0),
-            ("eval_particles", self.eval_particles, 1),
-        ]
-        for name, value, low in checks:
-            if not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, received {value!r}")
+        if isinstance(self.cmaes, dict):
+            object.__setattr__(self, "cmaes", CMAESConfig(**self.cmaes))
+        if isinstance(self.reward_prior, dict):
+            object.__setattr__(self, "reward_prior", RewardPrior(**self.reward_prior))
+        if not isinstance(self.cmaes, CMAESConfig):
+            raise ValueError(f"cmaes must be a CMAESConfig, received {self.cmaes!r}")
+        if self.reward_prior is not None and not isinstance(self.reward_prior, RewardPrior):
+            raise ValueError(
+                f"reward_prior must be a RewardPrior or None, received {self.reward_prior!r}"
+            )
+        check_fields(self)  # types: bools are bools, ints ints, floats finite
+        lows = {
+            "episodes": 1, "random_episodes": 1, "horizon": 1, "particles": 1, "features": 1,
+            "reward_features": 1, "fit_iterations": 0, "eval_episodes": 0, "eval_particles": 1,
+            "restarts": 0, "max_episode_steps": 1, "incumbent_horizon": 1, "belief_dim": 1,
+        }  # fmt: skip
+        for name, low in lows.items():
+            value = getattr(self, name)
+            if value is not None and value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, received {value}")
         if self.random_episodes > self.episodes:
             raise ValueError(
                 f"random_episodes ({self.random_episodes}) cannot exceed episodes ({self.episodes})"
             )
-        if self.max_episode_steps is not None and self.max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be >= 1, received {self.max_episode_steps}")
         if not 0.0 <= self.visited_starts <= 1.0:
             raise ValueError(f"visited_starts must be in [0, 1], received {self.visited_starts}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], received {self.gamma}")
-        if self.reward not in ("learned", "known"):
-            raise ValueError(f"reward must be 'learned' or 'known', received {self.reward!r}")
-        if self.reward_inputs not in ("sa", "sas"):
+        if self.incumbent_margin < 0:
             raise ValueError(
-                f"reward_inputs must be 'sa' or 'sas', received {self.reward_inputs!r}"
+                f"incumbent_margin must be >= 0 (standard errors), received {self.incumbent_margin}"
             )
-        if self.rollout_dtype not in ("float32", "float64"):
+        if self.reward_prior_check is not None and self.reward_prior_check <= 0:
             raise ValueError(
-                f"rollout_dtype must be 'float32' or 'float64', received {self.rollout_dtype!r}"
+                f"reward_prior_check must be > 0 (predictive standard deviations) or None, "
+                f"received {self.reward_prior_check}"
             )
-        if not (
-            isinstance(self.incumbent_margin, (int, float))
-            and self.incumbent_margin >= 0
-            and math.isfinite(self.incumbent_margin)
-        ):
-            raise ValueError(
-                f"incumbent_margin must be a finite number >= 0 (standard errors), received "
-                f"{self.incumbent_margin!r}"
-            )
-        if self.incumbent_horizon is not None and (
-            not isinstance(self.incumbent_horizon, int) or self.incumbent_horizon < 1
-        ):
-            raise ValueError(
-                f"incumbent_horizon must be an integer >= 1 or None, "
-                f"received {self.incumbent_horizon!r}"
-            )
-        if not isinstance(self.restarts, int) or self.restarts < 0:
-            raise ValueError(f"restarts must be an integer >= 0, received {self.restarts!r}")
-        if self.reward_prior_check is not None and not (
-            isinstance(self.reward_prior_check, (int, float))
-            and not isinstance(self.reward_prior_check, bool)
-            and math.isfinite(self.reward_prior_check)
-            and self.reward_prior_check > 0
-        ):
-            raise ValueError(
-                f"reward_prior_check must be a finite number > 0 (predictive standard "
-                f"deviations) or None, received {self.reward_prior_check!r}"
-            )
-        for name, v in (("max_lengthscale", self.max_lengthscale), ("max_snr", self.max_snr)):
-            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 1):
-                raise ValueError(f"{name} must be a finite number > 1 or None, received {v!r}")
-        if self.belief_dim is not None and self.belief_dim < 1:
-            raise ValueError(f"belief_dim must be >= 1 or None, received {self.belief_dim}")
+        if self.noise_std_floor <= 0:
+            raise ValueError(f"noise_std_floor must be > 0, received {self.noise_std_floor}")
+        for name in ("max_lengthscale", "max_snr"):
+            v = getattr(self, name)
+            if v is not None and v <= 1:
+                raise ValueError(f"{name} must be > 1 or None, received {v}")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(
                 f"hidden must be non-empty positive layer sizes, received {self.hidden}"
             )
 
     def replace(self, **changes: Any) -> BPSConfig:
+        """A copy with ``changes``; nested configs (cmaes, reward_prior) take dicts of their
+        own fields, merged into the current values."""
+        for name, cls in (("cmaes", CMAESConfig), ("reward_prior", RewardPrior)):
+            if isinstance(changes.get(name), dict):
+                current = getattr(self, name)
+                base = dataclasses.asdict(current) if current is not None else {}
+                changes[name] = cls(**{**base, **changes[name]})
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -231,69 +221,6 @@ class BPSConfig:
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ValueError(f"unknown config fields {sorted(unknown)}")
-        if isinstance(d.get("cmaes"), dict):
-            d["cmaes"] = CMAESConfig(**d["cmaes"])
-        if isinstance(d.get("reward_prior"), dict):
-            d["reward_prior"] = RewardPrior(**d["reward_prior"])
-        if "hidden" in d:
+        if isinstance(d.get("hidden"), list):
             d["hidden"] = tuple(d["hidden"])
         return cls(**d)
-
-
-# Thesis chapter 4 settings (DESIGN.md table). MountainCar's reward model uses the seed code's
-# hand-set hyperparameters: a reward model fitted by LML on do-nothing data is confident that
-# the unexplored goal pays nothing, and the search stays at doing nothing (DESIGN.md).
-_BULLET: dict[str, Any] = {
-    "horizon": 150,
-    "particles": 7,
-    "features": 100,
-    "shared_covariance": True,
-    "reward_features": 100,
-}
-THESIS_CONFIGS: dict[str, BPSConfig] = {
-    "Pendulum-v1": BPSConfig(
-        env_id="Pendulum-v1",
-        horizon=35,
-        particles=30,
-        features=50,
-        reward_features=150,
-        incumbent_horizon=200,  # the episode length: the check sees past the 35 steps
-        # one restart per epoch: 10 seeds reach -200 within 4 episodes in 9 (6 without) and
-        # stay there in 8 (5 without); README, Results
-        restarts=1,
-    ),
-    "MountainCarContinuous-v0": BPSConfig(
-        env_id="MountainCarContinuous-v0",
-        episodes=3,
-        horizon=120,
-        particles=7,
-        features=50,
-        reward_features=50,
-        reward_inputs="sas",
-        reward_prior=RewardPrior(),
-    ),
-    # thesis 4.2: shared-covariance dynamics; D is not stated there, 100 is our choice. Both
-    # have had a first learning check (3 seeds x 5 episodes, README).
-    # Imagined particles end where the real episode would (|theta| > 0.2): not in the thesis,
-    # whose rollouts never end; with it all 3 seeds we ran did better at every episode
-    # (README, Results). The shaped reward (thesis 4.2) stays.
-    "InvertedPendulumBulletEnv-v0": BPSConfig(
-        env_id="InvertedPendulumBulletEnv-v0",
-        reward_inputs="sas",
-        imagined_termination=True,
-        **_BULLET,
-    ),
-    # the same termination default: 11 of its 12 policy episodes (3 seeds) did better with it
-    "InvertedDoublePendulumBulletEnv-v0": BPSConfig(
-        env_id="InvertedDoublePendulumBulletEnv-v0",
-        reward_inputs="sa",
-        imagined_termination=True,
-        **_BULLET,
-    ),
-}
-
-
-def thesis_config(env_id: str, **overrides: Any) -> BPSConfig:
-    """The thesis settings for ``env_id`` (defaults for other ids), with ``overrides``."""
-    base = THESIS_CONFIGS.get(env_id, BPSConfig(env_id=env_id))
-    return base.replace(**overrides) if overrides else base

@@ -1,16 +1,17 @@
 """The one evaluation harness every agent (ours, DDPG, ...) is measured with.
 
-An agent needs ``predict(obs, deterministic=True) -> (action, state)`` (the stable-baselines3
-surface). Agents that track a belief in real time may also have ``reset_belief()`` and
-``observe(s, a, r, s_next)``; the harness calls them when present, so the policy sees the belief
-it was optimised for.
+An agent needs ``predict(obs, state, episode_start, deterministic=True) -> (action, state)``,
+the stable-baselines3 surface: the harness passes back the state of the previous step and
+``episode_start=True`` at an episode's first step, as SB3's ``evaluate_policy`` does, so an
+agent that tracks a belief (ours) sees the belief it was optimised for, and both harnesses
+score the same policy.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
@@ -32,7 +33,6 @@ class Episode:
     rewards: np.ndarray  # (T,)
     next_observations: np.ndarray  # (T, S)
     terminated: bool
-    info: dict[str, Any] = field(default_factory=dict)
 
 
 def _check_finite(what: str, value: np.ndarray, step: int) -> None:
@@ -56,9 +56,7 @@ def run_episode(
     obs, _ = env.reset(seed=seed)
     obs = np.asarray(obs, dtype=np.float64)
     _check_finite("observation", obs, 0)
-    tracks = random_actions is None and hasattr(agent, "observe")
-    if tracks and hasattr(agent, "reset_belief"):
-        agent.reset_belief()
+    state, start = None, True
     low, high = env.action_space.low, env.action_space.high
     O, A, R, O2 = [], [], [], []
     terminated = False
@@ -67,7 +65,8 @@ def run_episode(
         if random_actions is not None:
             action = random_actions.uniform(low, high).astype(env.action_space.dtype)
         else:
-            action, _ = agent.predict(obs, deterministic=True)
+            action, state = agent.predict(obs, state, episode_start=start, deterministic=True)
+            start = False
         action = np.asarray(action, dtype=env.action_space.dtype).reshape(env.action_space.shape)
         next_obs, reward, terminated, truncated, _ = env.step(action)
         next_obs = np.asarray(next_obs, dtype=np.float64)
@@ -79,8 +78,6 @@ def run_episode(
         A.append(np.asarray(action, dtype=np.float64))
         R.append(reward)
         O2.append(next_obs)
-        if tracks:
-            agent.observe(obs, action, reward, next_obs)
         obs = next_obs
         if terminated or truncated:
             break
@@ -117,31 +114,28 @@ def run_episodes_lockstep(
     max_steps: int | None = None,
 ) -> list[Episode]:
     """One episode per env (``envs[i]`` reset with ``seeds[i]``), all advanced together: one
-    ``agent.predict`` on ``(n, S)`` per step, and for an agent that tracks beliefs
-    ``reset_belief(num=n)`` and ``observe`` on ``(n, ...)`` rows. Each episode is what
-    :func:`run_episode` gives on its own env and seed (up to round-off). Rows of episodes that
-    have ended repeat their last transition, whose results are discarded.
+    ``agent.predict`` on ``(n, S)`` per step, the state carried for all rows. Each episode is
+    what :func:`run_episode` gives on its own env and seed (up to round-off). Rows of episodes
+    that have ended keep their last observation, and their actions are discarded.
     """
     n = len(seeds)
     if len(envs) != n or len(set(map(id, envs))) != n:
         raise ValueError(f"need {n} distinct envs for {n} seeds, received {len(envs)}")
-    tracks = hasattr(agent, "observe")
     obs = []
     for env, seed in zip(envs, seeds):
         o, _ = env.reset(seed=seed)
         obs.append(np.asarray(o, dtype=np.float64))
         _check_finite("observation", obs[-1], 0)
     obs_b = np.stack(obs)
-    if tracks and hasattr(agent, "reset_belief"):
-        agent.reset_belief(num=n)
+    state, starts = None, np.ones(n, dtype=bool)
     space = envs[0].action_space
     running = np.ones(n, dtype=bool)
     terminated = np.zeros(n, dtype=bool)
     traj: list[list[tuple]] = [[] for _ in range(n)]
-    last = [None] * n
     t = 0
     while running.any() and (max_steps is None or t < max_steps):
-        actions, _ = agent.predict(obs_b, deterministic=True)
+        actions, state = agent.predict(obs_b, state, episode_start=starts, deterministic=True)
+        starts = np.zeros(n, dtype=bool)
         actions = np.asarray(actions, dtype=space.dtype).reshape(n, *space.shape)
         next_b, rew_b = obs_b.copy(), np.zeros(n)
         t += 1
@@ -150,19 +144,10 @@ def run_episodes_lockstep(
             nxt = np.asarray(nxt, dtype=np.float64)
             _check_finite("observation", nxt, t)
             _check_finite("reward", np.asarray(r), t)
-            last[i] = (obs_b[i], np.asarray(actions[i], dtype=np.float64), float(r), nxt)
-            traj[i].append(last[i])
+            traj[i].append((obs_b[i], np.asarray(actions[i], dtype=np.float64), float(r), nxt))
             next_b[i], rew_b[i] = nxt, float(r)
             if term or trunc:
                 running[i], terminated[i] = False, bool(term)
-        if tracks:
-            rows = [last[i] for i in range(n)]  # an ended episode repeats its last transition
-            agent.observe(
-                np.stack([r[0] for r in rows]),
-                np.stack([r[1] for r in rows]),
-                np.array([r[2] for r in rows]),
-                np.stack([r[3] for r in rows]),
-            )
         obs_b = next_b
     S = envs[0].observation_space.shape[0]
     out = []

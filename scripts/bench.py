@@ -84,11 +84,11 @@ def bench_blr(args: argparse.Namespace) -> None:
 
 def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> float:
     """The seed code's way: one particle at a time, NumPy, Sherman-Morrison per step."""
-    eng = agent.rollout_engine()
+    eng = agent.world.rollout_engine(agent.policy, agent.config.horizon, agent.device)
     policy_theta = theta.detach().clone()
     saved = agent.policy.get_flat().detach().clone()
     agent.policy.set_flat(policy_theta)
-    models = [agent.dynamics] + ([agent.reward_model] if agent.reward_model is not None else [])
+    models = agent.world.models()
     prep = []
     for m in models:
         post = m.posterior
@@ -107,8 +107,8 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
         ret = 0.0
         for t in range(H):
             e = None
-            if agent.embedding is not None:
-                emb = agent.embedding
+            if agent.world.embedding is not None:
+                emb = agent.world.embedding
                 pre = np.zeros(emb.dim)
                 for i, (_m, a0, w0, *_r) in enumerate(prep):
                     ainv, w = state[i]
@@ -167,7 +167,7 @@ def history_bytes(agent, C: int, P: int, H: int, itemsize: int) -> int:
     """Bytes of belief history a generation must read: step t reads the t earlier rows of
     every tracked model once (the fused kernel; the torch ops read them twice),
     ``B sum_t t sum_models G D``."""
-    models = [agent.dynamics] + ([agent.reward_model] if agent.reward_model is not None else [])
+    models = agent.world.models()
     width = sum(m.num_groups * m.num_features for m in models)
     return C * P * width * itemsize * (H * (H - 1) // 2)
 
@@ -181,8 +181,7 @@ def stream_bandwidth(nbytes: int, dtype: torch.dtype, repeats: int) -> float:
 
 def bench_generation(args: argparse.Namespace) -> None:
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search import kernels
-    from bayes_policy_search.config import thesis_config
+    from bayes_policy_search import kernels, thesis_config
 
     kernels.warm_up()  # numba compiles on first use; not inside a timed generation
     print(
@@ -196,17 +195,19 @@ def bench_generation(args: argparse.Namespace) -> None:
         for tracking in (True, False):
             cfg = thesis_config(env_id, episodes=1, eval_episodes=0, belief_tracking=tracking)
             agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
-            agent.fit_models()
+            agent.world.fit()
             gen = torch.Generator().manual_seed(1)
             C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
             thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
-            s0 = agent.sample_start_states(P)
+            s0 = agent.world.sample_start_states(P, agent.rollout_generator)
             # with tracking off there is no history, so no kernel to choose
             kernel_names = ("fused", "torch") if tracking else ("-",)
             engines = {}
             for kernel in kernel_names:
                 for name in ("float64", "float32"):
-                    eng = agent.rollout_engine()
+                    eng = agent.world.rollout_engine(
+                        agent.policy, agent.config.horizon, agent.device
+                    )
                     eng.dtype = getattr(torch, name)
                     eng.kernel = "auto" if kernel == "-" else kernel
                     engines[(kernel, name)] = eng
@@ -262,25 +263,24 @@ def _peak_rss_of_one_generation(env_id: str, dtype: str, tracking: bool) -> tupl
     import resource
 
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search import kernels
-    from bayes_policy_search.config import thesis_config
+    from bayes_policy_search import kernels, thesis_config
 
     kernels.warm_up()  # numba's compiler memory is not the rollout's
     cfg = thesis_config(
         env_id, episodes=1, eval_episodes=0, belief_tracking=tracking, rollout_dtype=dtype
     )
     agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
-    agent.fit_models()
-    eng = agent.rollout_engine()
+    agent.world.fit()
+    eng = agent.world.rollout_engine(agent.policy, agent.config.horizon, agent.device)
     gen = torch.Generator().manual_seed(1)
     C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
     th = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
-    s0 = agent.sample_start_states(P)
+    s0 = agent.world.sample_start_states(P, agent.rollout_generator)
     nz = eng.draw_noise(P, gen)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     eng.evaluate(th, s0, nz)
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    models = [agent.dynamics] + ([agent.reward_model] if agent.reward_model is not None else [])
+    models = agent.world.models()
     width = sum(m.num_groups * m.num_features for m in models)
     itemsize = torch.tensor([], dtype=getattr(torch, dtype)).element_size()
     state = C * P * H * width * itemsize if tracking else 0
@@ -296,7 +296,7 @@ def bench_memory(args: argparse.Namespace) -> None:
         "(C P H sum G D x itemsize) |"
     )
     print("|---|---|---|---|---|---|")
-    from bayes_policy_search.config import thesis_config
+    from bayes_policy_search import thesis_config
 
     for env_id in args.envs:
         cfg = thesis_config(env_id)
@@ -324,7 +324,7 @@ def bench_scaling(args: argparse.Namespace) -> None:
     """Time per generation (tracking on) as C x P, H and D grow, one axis at a time around the
     Pendulum thesis config; fits the log-log slope of each axis; writes docs/scaling.png."""
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search.config import thesis_config
+    from bayes_policy_search import thesis_config
 
     base = {"particles": 30, "horizon": 35, "features": 50}
     axes = {
@@ -350,12 +350,12 @@ def bench_scaling(args: argparse.Namespace) -> None:
                 reward_features=cfg["features"],
             )
             agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0).learn()
-            agent.fit_models()
-            eng = agent.rollout_engine()
+            agent.world.fit()
+            eng = agent.world.rollout_engine(agent.policy, agent.config.horizon, agent.device)
             gen = torch.Generator().manual_seed(1)
             C = config.cmaes.popsize
             th = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
-            s0 = agent.sample_start_states(config.particles)
+            s0 = agent.world.sample_start_states(config.particles, agent.rollout_generator)
             nz = eng.draw_noise(config.particles, gen)
             ms = 1e3 * median_time(
                 lambda e=eng, t=th, s=s0, n=nz: e.evaluate(t, s, n), args.repeats, 1
@@ -397,16 +397,15 @@ def bench_breakdown(args: argparse.Namespace) -> None:
     import collections
 
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search import belief, kernels
-    from bayes_policy_search.config import thesis_config
+    from bayes_policy_search import belief, kernels, thesis_config
 
     cfg = thesis_config("Pendulum-v1", episodes=1, eval_episodes=0)
     agent = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=0).learn()
-    agent.fit_models()
-    eng = agent.rollout_engine()
+    agent.world.fit()
+    eng = agent.world.rollout_engine(agent.policy, agent.config.horizon, agent.device)
     gen = torch.Generator().manual_seed(1)
     th = torch.randn(cfg.cmaes.popsize, agent.policy.num_params, generator=gen, dtype=torch.float64)
-    s0 = agent.sample_start_states(cfg.particles)
+    s0 = agent.world.sample_start_states(cfg.particles, agent.rollout_generator)
     nz = eng.draw_noise(cfg.particles, gen)
     acc: dict[str, float] = collections.defaultdict(float)
 
@@ -457,7 +456,7 @@ def bench_evaluation(args: argparse.Namespace) -> None:
     import gymnasium
 
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search.config import thesis_config
+    from bayes_policy_search import thesis_config
     from bayes_policy_search.evaluation import evaluate
 
     print("| env | episodes x steps | one after another s | lockstep s | ratio | max return diff |")
@@ -465,7 +464,7 @@ def bench_evaluation(args: argparse.Namespace) -> None:
     for env_id in args.envs:
         cfg = thesis_config(env_id, episodes=1, eval_episodes=0)
         agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
-        agent.fit_models()
+        agent.world.fit()
         n = thesis_config(env_id).eval_episodes
         envs = [gymnasium.make(env_id) for _ in range(n)]
         seq_t, lock_t = [], []

@@ -37,7 +37,7 @@ def run_one(job: tuple[str, str, int, int, int | None]) -> tuple[str, int, list[
         t0 = time.perf_counter()
         if agent_name == "bps":
             from agents.bps import BayesPolicySearchAgent
-            from bayes_policy_search.config import thesis_config
+            from bayes_policy_search import thesis_config
 
             agent = BayesPolicySearchAgent(
                 env_id, thesis_config(env_id, episodes=episodes), seed=seed

@@ -14,7 +14,6 @@ failure happens after the horizon.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -37,8 +36,10 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     agent = BayesPolicySearchAgent.load(args.checkpoint)
     c = agent.config
-    engine_h = agent.rollout_engine()
-    print(f"{agent.env_id}, after {agent.num_episodes} episodes, H={c.horizon}, gamma={c.gamma}")
+    engine_h = agent.world.rollout_engine(agent.policy, agent.config.horizon, agent.device)
+    print(
+        f"{agent.task.env_id}, after {agent.num_episodes} episodes, H={c.horizon}, gamma={c.gamma}"
+    )
     print(
         "| eval seed | real return | real first-H (disc.) | imagined first-H (disc.) | "
         "imagined whole episode | real whole episode (disc.) |"
@@ -56,9 +57,7 @@ def main() -> int:
         im_h = float(
             engine_h.evaluate(theta, s0, engine_h.draw_noise(args.particles, gen)).returns[0]
         )
-        agent.config = dataclasses.replace(c, horizon=T)
-        engine_t = agent.rollout_engine()
-        agent.config = c
+        engine_t = agent.world.rollout_engine(agent.policy, T, agent.device)
         im_t = float(
             engine_t.evaluate(theta, s0, engine_t.draw_noise(args.particles, gen)).returns[0]
         )

@@ -11,148 +11,86 @@ is reloaded and evaluated once at the end to prove the checkpoint.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
+import tyro
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.bps import BayesPolicySearchAgent
-from bayes_policy_search.config import thesis_config
+from bayes_policy_search import BPSConfig, thesis_config
 from bayes_policy_search.envs import make_env
 from bayes_policy_search.evaluation import evaluate
 
+SCRIPT_FLAGS = """script flags (every other flag is a field of the agent's config, below):
+  --env ID            gymnasium id (default Pendulum-v1)
+  --agent {bps,ddpg}  bps: Bayesian policy search (default); ddpg: the SB3 baseline
+  --episodes N        real episodes in total, the random one included
+  --seed N            the agent's seed (default 0)
+  --logdir DIR        parent directory of run directories (default runs)
+  --device DEV        cpu or cuda (default cpu)
+  --threads N         torch CPU threads (default 1; on small shared machines 2 threads
+                      were seen to run much slower, BENCHMARKS.md)
+  --resume RUN_DIR    continue the run in RUN_DIR from its last checkpoint (with its own
+                      config; only --episodes, to extend it, --quiet and --threads apply)
+  --quiet             no console progress
+"""
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--env", default="Pendulum-v1", help="gymnasium id (default Pendulum-v1)")
-    p.add_argument(
-        "--agent",
-        choices=["bps", "ddpg"],
-        default="bps",
-        help="bps: Bayesian policy search (default); ddpg: the SB3 baseline with "
-        "rl-baselines3-zoo settings (flags that do not apply are ignored)",
-    )
-    p.add_argument("--episodes", type=int, help="real episodes in total, the random one included")
+
+def script_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("-h", "--help", action="store_true")
+    p.add_argument("--env", default="Pendulum-v1")
+    p.add_argument("--agent", choices=["bps", "ddpg"], default="bps")
+    p.add_argument("--episodes", type=int)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--logdir", default="runs", help="parent directory of run directories")
-    p.add_argument("--device", default="cpu", help="device of the rollouts (cpu, cuda)")
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=1,
-        help="torch CPU threads (default 1: on small shared machines 2 threads were "
-        "seen to run much slower; see BENCHMARKS.md)",
-    )
-    p.add_argument("--horizon", type=int, help="H, imagined steps")
-    p.add_argument("--particles", type=int, help="P, Monte Carlo particles")
-    p.add_argument("--features", type=int, help="D, random features per dynamics output")
-    p.add_argument("--reward-features", type=int, help="D of the learned reward model")
-    p.add_argument("--popsize", type=int, help="CMA-ES population size")
-    p.add_argument("--generations", type=int, help="CMA-ES generations per epoch")
-    p.add_argument("--sigma0", type=float, help="CMA-ES initial step size")
-    p.add_argument(
-        "--no-belief-tracking",
-        action="store_true",
-        help="do not update particle posteriors in rollouts (thesis 'sans hyperstate')",
-    )
-    p.add_argument("--no-belief-input", action="store_true", help="policy sees the state only")
-    p.add_argument("--reward", choices=["learned", "known"], help="reward model (default learned)")
-    p.add_argument(
-        "--rollout-dtype",
-        choices=["float32", "float64"],
-        help="dtype of the belief histories in imagined rollouts (default float64)",
-    )
-    p.add_argument(
-        "--reward-prior-check",
-        type=float,
-        metavar="K",
-        help="with a hand-set reward prior (MountainCar): fit the reward hyperparameters by "
-        "LML once an observed reward lies more than K predictive sds from it (default 5)",
-    )
-    p.add_argument(
-        "--no-reward-prior-check",
-        action="store_true",
-        help="keep a hand-set reward prior whatever the data (the thesis's seed code)",
-    )
-    p.add_argument(
-        "--imagined-termination",
-        action="store_true",
-        help="end imagined particles at the env's known termination (e.g. MountainCar's goal)",
-    )
-    p.add_argument(
-        "--visited-starts",
-        type=float,
-        help="fraction of imagined start states drawn from visited real states (default 0)",
-    )
-    p.add_argument(
-        "--keep-incumbent",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="keep the previous policy where CMA-ES's choice scores lower on fresh imagined "
-        "rollouts (default: the env's config)",
-    )
-    p.add_argument(
-        "--incumbent-horizon",
-        type=int,
-        help="imagined steps of that check (default: the env's config, else --horizon)",
-    )
-    p.add_argument(
-        "--restarts",
-        type=int,
-        help="extra CMA-ES searches per epoch from fresh weights, the best judged like the "
-        "incumbent (default: the env's config)",
-    )
-    p.add_argument("--eval-episodes", type=int, help="evaluation episodes after each episode")
-    p.add_argument("--quiet", action="store_true", help="no console progress")
-    p.add_argument(
-        "--resume",
-        metavar="RUN_DIR",
-        help="continue the run in RUN_DIR from its last checkpoint (its own config; "
-        "other flags but --quiet/--threads are ignored)",
-    )
-    return p.parse_args(argv)
+    p.add_argument("--logdir", default="runs")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--resume", metavar="RUN_DIR")
+    p.add_argument("--quiet", action="store_true")
+    return p
 
 
-def build_config(args: argparse.Namespace):
-    overrides = {
-        "episodes": args.episodes,
-        "horizon": args.horizon,
-        "particles": args.particles,
-        "features": args.features,
-        "reward_features": args.reward_features,
-        "reward": args.reward,
-        "rollout_dtype": args.rollout_dtype,
-        "visited_starts": args.visited_starts,
-        "imagined_termination": True if args.imagined_termination else None,
-        "keep_incumbent": args.keep_incumbent,
-        "incumbent_horizon": args.incumbent_horizon,
-        "restarts": args.restarts,
-        "eval_episodes": args.eval_episodes,
-    }
-    overrides = {k: v for k, v in overrides.items() if v is not None}
-    if args.no_belief_tracking:
-        overrides["belief_tracking"] = False
-    if args.no_belief_input:
-        overrides["belief_input"] = False
-    if args.reward_prior_check is not None and args.no_reward_prior_check:
-        raise ValueError("--reward-prior-check and --no-reward-prior-check exclude each other")
-    if args.reward_prior_check is not None:
-        overrides["reward_prior_check"] = args.reward_prior_check
-    if args.no_reward_prior_check:
-        overrides["reward_prior_check"] = None
-    config = thesis_config(args.env, **overrides)
-    cm = {"popsize": args.popsize, "generations": args.generations, "sigma0": args.sigma0}
-    cm = {k: v for k, v in cm.items() if v is not None}
-    if cm:
-        config = config.replace(cmaes=type(config.cmaes)(**{**config.cmaes.__dict__, **cm}))
-    return config
+def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
+    """Script flags by argparse, then the agent's config by tyro from the config dataclass
+    (every field a flag, its docstring the help, the task's thesis settings the defaults)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, rest = script_parser().parse_known_args(argv)
+    if args.help:
+        print(__doc__ + "\n" + SCRIPT_FLAGS)
+        rest = ["--help"]
+    if args.resume:
+        if rest:
+            raise SystemExit(
+                f"error: --resume continues a run with its own config; {' '.join(rest)} "
+                f"cannot change it (only --episodes, --quiet and --threads apply)"
+            )
+        return args, None
+    if args.agent == "ddpg":
+        from agents.ddpg import ZOO_CONFIGS, DDPGConfig
+
+        default: Any = ZOO_CONFIGS.get(args.env, DDPGConfig())
+        cls: Any = DDPGConfig
+    else:
+        default = thesis_config(args.env)
+        if args.episodes is not None:
+            default = default.replace(episodes=args.episodes)
+        cls = BPSConfig
+    prog = f"train.py --agent {args.agent} --env {args.env}"
+    config = tyro.cli(
+        cls, default=default, args=rest, prog=prog, config=(tyro.conf.AvoidSubcommands,)
+    )
+    return args, config
 
 
 def make_progress(quiet: bool, t0: float, generations: int | None = None):
@@ -222,6 +160,8 @@ def finish(agent, run_dir: Path, t0: float, quiet: bool) -> int:
 
 def resume(args: argparse.Namespace, t0: float) -> int:
     run_dir = Path(args.resume)
+    if run_dir.is_file():
+        raise SystemExit(f"error: --resume takes the run directory, not a file: {run_dir.parent}")
     try:
         agent = BayesPolicySearchAgent.resume(
             run_dir, tensorboard_log=run_dir, callback=make_progress(args.quiet, t0)
@@ -230,13 +170,13 @@ def resume(args: argparse.Namespace, t0: float) -> int:
         raise SystemExit(f"error: {exc}") from None
     if not args.quiet:
         print(f"resuming {run_dir} after episode {agent.num_episodes}", flush=True)
-    return train_and_finish(agent, run_dir, t0, args.quiet)
+    return train_and_finish(agent, run_dir, t0, args.quiet, episodes=args.episodes)
 
 
-def train_and_finish(agent, run_dir: Path, t0: float, quiet: bool) -> int:
+def train_and_finish(agent, run_dir: Path, t0: float, quiet: bool, episodes=None) -> int:
     """Learn with a checkpoint after every episode; on Ctrl-C/SIGTERM keep the last one."""
     try:
-        agent.learn(checkpoint_dir=run_dir)
+        agent.learn(episodes, checkpoint_dir=run_dir)
     except KeyboardInterrupt:
         print(f"interrupted; continue with --resume {run_dir}", file=sys.stderr)
         return 130
@@ -244,14 +184,13 @@ def train_and_finish(agent, run_dir: Path, t0: float, quiet: bool) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    if args.threads < 1:
-        raise SystemExit(f"--threads must be >= 1, received {args.threads}")
-    torch.set_num_threads(args.threads)
     try:
-        config = build_config(args)
-    except ValueError as exc:
+        args, config = parse_args(argv)
+    except ValueError as exc:  # the config's own validation, one line
         raise SystemExit(f"error: {exc}") from None
+    if args.threads < 1:
+        raise SystemExit(f"error: --threads must be >= 1, received {args.threads}")
+    torch.set_num_threads(args.threads)
     signal.signal(signal.SIGTERM, _terminate)
     t0 = time.perf_counter()
     if args.resume:
@@ -262,48 +201,36 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"error: {exc}") from None
     run_dir = Path(args.logdir) / f"{args.env}__{args.agent}__{args.seed}__{int(time.time())}"
     run_dir.mkdir(parents=True, exist_ok=False)
-    (run_dir / "config.json").write_text(config.to_json())
+    generations = getattr(getattr(config, "cmaes", None), "generations", None)
+    progress = make_progress(args.quiet, t0, generations)
+    try:
+        if args.agent == "ddpg":
+            from agents.ddpg import DDPGAgent
 
-    progress = make_progress(args.quiet, t0, config.cmaes.generations)
-
-    if args.agent == "ddpg":
-        from agents.ddpg import DDPGAgent
-
-        agent = DDPGAgent(
-            args.env,
-            seed=args.seed,
-            device=args.device,
-            tensorboard_log=run_dir,
-            callback=progress,
-        )
-        (run_dir / "config.json").write_text(
-            json.dumps(agent.config.__dict__, indent=2, default=list)
-        )
-        if not args.quiet:
-            print(f"run dir {run_dir}", flush=True)
-        agent.learn(episodes=args.episodes)
-        path = run_dir / "agent"
-        agent.save(path)
-        reloaded = DDPGAgent.load(path)
-    else:
-        try:
-            agent = BayesPolicySearchAgent(
-                args.env,
-                config,
-                seed=args.seed,
-                device=args.device,
-                tensorboard_log=run_dir,
+            agent = DDPGAgent(
+                args.env, config, seed=args.seed, device=args.device, tensorboard_log=run_dir,
                 callback=progress,
-            )
-        except ValueError as exc:
-            raise SystemExit(f"error: {exc}") from None
-        if not args.quiet:
-            print(f"run dir {run_dir}", flush=True)
-        return train_and_finish(agent, run_dir, t0, args.quiet)
-    res = evaluate(reloaded, reloaded.env, episodes=max(1, config.eval_episodes))
+            )  # fmt: skip
+        else:
+            agent = BayesPolicySearchAgent(
+                args.env, config, seed=args.seed, device=args.device, tensorboard_log=run_dir,
+                callback=progress,
+            )  # fmt: skip
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(agent.config), indent=2))
     if not args.quiet:
-        print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
-    return 0
+        print(f"run dir {run_dir}", flush=True)
+    if args.agent == "ddpg":
+        agent.learn(episodes=args.episodes)
+        path = run_dir / "agent.zip"
+        agent.save(path)
+        reloaded = DDPGAgent.load(path, config=config)
+        res = evaluate(reloaded, reloaded.eval_env, episodes=max(1, config.eval_episodes))
+        if not args.quiet:
+            print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
+        return 0
+    return train_and_finish(agent, run_dir, t0, args.quiet)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from agents import BayesPolicySearchAgent
-from bayes_policy_search.config import BPSConfig, thesis_config
+from bayes_policy_search import BPSConfig, thesis_config
 from bayes_policy_search.evaluation import evaluate
 from bayes_policy_search.optim.cmaes import CMAESConfig
 
@@ -42,14 +42,14 @@ def test_learn_predict_save_load_round_trip(tmp_path):
     assert agent.num_episodes == 2 and len(agent.history) == 2
     obs = np.array([0.3, -0.9, 0.5], dtype=np.float32)
     a, state = agent.predict(obs)
-    assert state is None and a.shape == (1,) and -2 <= a[0] <= 2
+    assert state is not None and a.shape == (1,) and -2 <= a[0] <= 2  # the belief travels
     agent.save(tmp_path / "agent.pt")
     loaded = BayesPolicySearchAgent.load(tmp_path / "agent.pt")
     batch = np.random.RandomState(0).uniform(-1, 1, size=(7, 3))
     assert np.array_equal(agent.predict(batch)[0], loaded.predict(batch)[0])
     x = torch.as_tensor(np.random.RandomState(1).uniform(-1, 1, size=(5, 4)))
-    m1, v1 = agent.dynamics.predict(x)
-    m2, v2 = loaded.dynamics.predict(x)
+    m1, v1 = agent.world.dynamics.predict(x)
+    m2, v2 = loaded.world.dynamics.predict(x)
     assert torch.equal(m1, m2) and torch.equal(v1, v2)
     # loading continues where it stopped: one more episode runs
     loaded.learn(3)
@@ -182,8 +182,8 @@ def tiny_train_cmd(logdir, episodes=2, generations=2, *extra):
         "--particles": 3,
         "--features": 6,
         "--reward-features": 6,
-        "--popsize": 4,
-        "--generations": generations,
+        "--cmaes.popsize": 4,
+        "--cmaes.generations": generations,
         "--eval-episodes": 1,
         "--logdir": logdir,
     }
@@ -245,13 +245,17 @@ def test_pendulum_reaches_minus_200_within_4_episodes():
 def test_visited_starts_mix_reset_draws_with_states_of_policy_episodes():
     agent = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=2, visited_starts=0.5), seed=0)
     agent.learn(1)  # the random episode only: no policy states yet, so Algorithm 2's draws
-    random_states = {tuple(r) for r in agent.data["obs"][0].round(12).tolist()}
+    random_states = {tuple(r) for r in agent.world.data["obs"][0].round(12).tolist()}
     assert not any(
-        tuple(r) in random_states for r in agent.sample_start_states(40).numpy().round(12).tolist()
+        tuple(r) in random_states
+        for r in agent.world.sample_start_states(40, agent.rollout_generator)
+        .numpy()
+        .round(12)
+        .tolist()
     )
     agent.learn(2)  # and one policy episode
-    visited = {tuple(r) for r in agent.data["obs"][1].round(12).tolist()}
-    s0 = agent.sample_start_states(40)
+    visited = {tuple(r) for r in agent.world.data["obs"][1].round(12).tolist()}
+    s0 = agent.world.sample_start_states(40, agent.rollout_generator)
     from_data = [tuple(r) in visited for r in s0.numpy().round(12).tolist()]
     assert s0.shape == (40, 3) and s0.dtype == torch.float64
     # the last 20 are visited states; the first 20 fresh reset draws (continuous, so never equal)
@@ -266,10 +270,11 @@ def test_refit_keeps_the_policy_that_ran():
     agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=5)
     agent.learn(2)  # random episode, then one policy episode
     s = torch.as_tensor(np.random.RandomState(2).uniform(-1, 1, size=(9, 3)))
-    e = torch.zeros(9, agent.belief_dim, dtype=torch.float64)
+    e = torch.zeros(9, agent.world.belief_dim, dtype=torch.float64)
     before = agent.policy(s, e)
     mean_before = agent.policy.state_mean.clone()
-    agent.fit_models()
+    agent.world.fit()
+    agent._normalise_policy_inputs()
     assert not torch.equal(agent.policy.state_mean, mean_before)  # the statistics moved
     torch.testing.assert_close(agent.policy(s, e), before, rtol=0, atol=1e-12)
 
@@ -281,20 +286,20 @@ def _judged_agent():
     )
     agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0)
     agent.learn(1)
-    agent.fit_models()
+    agent.world.fit()
     return agent, config, agent.policy.num_params
 
 
 def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference():
     import dataclasses
 
-    agent, config, n = _judged_agent()
+    agent, _config, n = _judged_agent()
     gen = torch.Generator().manual_seed(4)
     inc, cand = torch.randn(2, n, generator=gen, dtype=torch.float64)
     state = agent.rollout_generator.get_state()
     # the slow, obvious version: both policies on the same draws, then a textbook paired SE
-    engine = agent.rollout_engine(30)
-    s0 = agent.sample_start_states(60)
+    engine = agent.world.rollout_engine(agent.policy, 30, agent.device)
+    s0 = agent.world.sample_start_states(60, agent.rollout_generator)
     rets = engine.evaluate(
         torch.stack([inc, cand]), s0, engine.draw_noise(60, agent.rollout_generator)
     )
@@ -304,9 +309,9 @@ def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference
     better, worse = (cand, inc) if mean > 0 else (inc, cand)
     z = abs(mean) / se  # how many standard errors the better one wins by
     for margin, expect in ((0.0, better), (0.9 * z, better), (1.1 * z, worse)):
-        agent.config = dataclasses.replace(config, incumbent_margin=margin)
+        agent.search.config = dataclasses.replace(agent.config, incumbent_margin=margin)
         agent.rollout_generator.set_state(state)  # the same draws as above
-        chosen, scalars = agent.incumbent_check(worse, better)
+        chosen, scalars = agent.search.incumbent_check(worse, better, engine)
         assert torch.equal(chosen, expect), margin
         assert scalars["cmaes/incumbent_diff_se"] == pytest.approx(se, rel=1e-9)
 
@@ -317,21 +322,21 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     spin = still.clone()
     spin[-1] = 10.0  # output bias: full torque one way, the pendulum spins up
     # the slow, obvious judge: many more particles than the check uses
-    engine = agent.rollout_engine(30)
+    engine = agent.world.rollout_engine(agent.policy, 30, agent.device)
     g = torch.Generator().manual_seed(123)
-    s0 = agent.sample_start_states(2000)
+    s0 = agent.world.sample_start_states(2000, agent.rollout_generator)
     truth = engine.evaluate(torch.stack([still, spin]), s0, engine.draw_noise(2000, g)).returns
     assert abs(float(truth[0] - truth[1])) > 10.0  # the premise: the model tells them apart
     better, worse = (still, spin) if truth[0] > truth[1] else (spin, still)
-    kept, scalars = agent.incumbent_check(better, worse)
+    kept, scalars = agent.search.incumbent_check(better, worse, engine)
     assert torch.equal(kept, better) and scalars["cmaes/kept_incumbent"] == 1.0
     assert scalars["cmaes/incumbent_return"] > scalars["cmaes/candidate_return"]
-    taken, scalars = agent.incumbent_check(worse, better)
+    taken, scalars = agent.search.incumbent_check(worse, better, engine)
     assert torch.equal(taken, better) and scalars["cmaes/kept_incumbent"] == 0.0
     # restarts are judged the same way: the better one wins from either side
-    chosen, scalars = agent.select_restart(worse, [still.clone().fill_(0.3), better])
+    chosen, scalars = agent.search.select_restart(worse, [still.clone().fill_(0.3), better], engine)
     assert torch.equal(chosen, better) and scalars["cmaes/took_restart"] == 1.0
-    chosen, scalars = agent.select_restart(better, [worse])
+    chosen, scalars = agent.search.select_restart(better, [worse], engine)
     assert torch.equal(chosen, better) and scalars["cmaes/took_restart"] == 0.0
     assert scalars["cmaes/warm_search_return"] > scalars["cmaes/best_restart_return"]
     # inside learn: no check in the first policy search (its incumbent would be the random
@@ -356,14 +361,14 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
         "Pendulum-v1", tiny(reward="known", keep_incumbent=False, restarts=1), seed=1
     )
     chosen = []
-    select = agent.select_restart
+    select = agent.search.select_restart
 
     def recording(*args, **kwargs):
         out = select(*args, **kwargs)
         chosen.append((args, out[0]))
         return out
 
-    agent.select_restart = recording
+    agent.search.select_restart = recording
     agent.learn(2)
     (((warm, restarts, _engine), kept),) = chosen
     assert len(restarts) == 1 and not torch.equal(warm, restarts[0])  # two separate searches
@@ -385,10 +390,15 @@ def test_lockstep_evaluation_equals_one_episode_after_another(env_id):
     lockstep = evaluate(agent, agent.env, seeds=seeds, max_steps=60, envs=envs)
     assert len(set(one_by_one.returns)) == len(seeds)  # different episodes, not one repeated
     np.testing.assert_allclose(lockstep.returns, one_by_one.returns, rtol=1e-9, atol=1e-9)
-    # the policy really saw each episode's own belief: the embedding moved from 0
-    assert agent._live[0].batch == len(seeds)
-    e = agent.embedding(agent._live)
-    assert e.shape == (len(seeds), agent.belief_dim) and float(e.abs().min()) > 0
+    # the policy really saw each episode's own belief: after a few steps the embedding of
+    # each lockstep row has moved from 0, each its own way
+    obs = np.stack([gymnasium.make(env_id).reset(seed=s)[0] for s in seeds]).astype(np.float64)
+    _, state = agent.predict(obs)
+    for _ in range(3):
+        obs = obs + 0.01
+        _, state = agent.predict(obs, state, episode_start=np.zeros(len(seeds), bool))
+    e = agent.world.embed(state.beliefs)
+    assert e.shape == (len(seeds), agent.world.belief_dim) and float(e.abs().min()) > 0
     assert len({tuple(r) for r in e.numpy().round(12).tolist()}) == len(seeds)
 
 
@@ -410,8 +420,9 @@ def test_lockstep_episodes_end_separately():
 def _add_transition(agent, obs, act, rew, nxt):
     """One more real transition in the agent's data, as a one-step episode."""
     for key, value in (("obs", obs), ("act", act), ("next", nxt)):
-        agent.data[key].append(value.numpy()[None])
-    agent.data["rew"].append(np.array([rew]))
+        agent.world.data[key].append(value.numpy()[None])
+    agent.world.data["rew"].append(np.array([rew]))
+    agent.num_episodes += 1
 
 
 def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_prior(tmp_path):
@@ -421,34 +432,37 @@ def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_p
     )  # reward_prior_check=5, the default
     assert agent.config.reward_prior_check == 5.0
     agent.learn(1)  # the random episode: rewards -0.1 a^2, well inside the hand-set prior
-    out = agent.fit_models()
+    out = agent.world.fit()
     assert out["model/reward_prior_rejected"] == 0.0
     assert out["model/reward_prior_max_residual"] < 1.0
-    assert not agent.reward_model.normalize_targets  # still the hand-set, raw-unit model
-    hand_set_ls = agent.reward_model.features.log_lengthscale.detach().clone()
+    assert not agent.world.reward_model.normalize_targets  # still the hand-set, raw-unit model
+    hand_set_ls = agent.world.reward_model.features.log_lengthscale.detach().clone()
 
     # the slow version of the residual: one point at a time
-    obs, act, rew, nxt = agent._dataset()
+    obs, act, rew, nxt = agent.world.dataset()
     xr = torch.cat([obs, act, nxt], -1)
     slow = 0.0
     for i in range(len(rew)):
-        m, v = agent.reward_model.predict(xr[i : i + 1])
+        m, v = agent.world.reward_model.predict(xr[i : i + 1])
         slow = max(slow, abs(float(rew[i] - m[0, 0])) / math.sqrt(float(v[0, 0])))
     assert out["model/reward_prior_max_residual"] == pytest.approx(slow, rel=1e-9)
 
     # a goal transition (+100) the hand-set model cannot explain
     _add_transition(agent, obs[-1], act[-1], 100.0, nxt[-1])
-    out = agent.fit_models()
+    out = agent.world.fit()
     assert out["model/reward_prior_max_residual"] > 5.0
     assert out["model/reward_prior_rejected"] == 1.0
-    assert agent.reward_model.normalize_targets  # LML-fitted, standardised targets
-    assert not torch.equal(agent.reward_model.features.log_lengthscale.detach(), hand_set_ls)
-    assert "model/reward_prior_max_residual" not in agent.fit_models()  # stays rejected
+    assert agent.world.reward_model.normalize_targets  # LML-fitted, standardised targets
+    ls = agent.world.reward_model.features.log_lengthscale.detach()
+    assert not torch.equal(ls, hand_set_ls)
+    assert "model/reward_prior_max_residual" not in agent.world.fit()  # stays rejected
 
     agent.save(tmp_path / "agent.pt")
     loaded = BayesPolicySearchAgent.load(tmp_path / "agent.pt")
-    assert loaded._reward_prior_rejected and loaded.reward_model.normalize_targets
-    torch.testing.assert_close(loaded.reward_model.predict(xr), agent.reward_model.predict(xr))
+    assert loaded.world.prior_rejected and loaded.world.reward_model.normalize_targets
+    torch.testing.assert_close(
+        loaded.world.reward_model.predict(xr), agent.world.reward_model.predict(xr)
+    )
 
     # off (None) keeps the hand-set hyperparameters whatever the data
     agent = BayesPolicySearchAgent(
@@ -456,9 +470,11 @@ def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_p
     )
     agent.learn(1)
     _add_transition(agent, obs[-1], act[-1], 100.0, nxt[-1])
-    out = agent.fit_models()
+    out = agent.world.fit()
     assert "model/reward_prior_max_residual" not in out
-    assert out["model/reward_prior_rejected"] == 0.0 and not agent.reward_model.normalize_targets
+    assert (
+        out["model/reward_prior_rejected"] == 0.0 and not agent.world.reward_model.normalize_targets
+    )
 
 
 @pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), float("inf"), "5", True])
@@ -467,23 +483,40 @@ def test_bad_reward_prior_check(value):
         thesis_config("MountainCarContinuous-v0", reward_prior_check=value)
 
 
-def test_train_script_reward_prior_check_flags():
+def _train_module():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
     train = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(train)
+    return train
+
+
+def test_train_script_flags_are_the_config_fields():
+    train = _train_module()
     mc = ["--env", "MountainCarContinuous-v0"]
-    assert train.build_config(train.parse_args(mc)).reward_prior_check == 5.0
-    cfg = train.build_config(train.parse_args([*mc, "--reward-prior-check", "3"]))
-    assert cfg.reward_prior_check == 3.0
-    assert (
-        train.build_config(train.parse_args([*mc, "--no-reward-prior-check"])).reward_prior_check
-        is None
+    _, cfg = train.parse_args(mc)
+    assert cfg == thesis_config("MountainCarContinuous-v0")  # the task's thesis defaults
+    assert train.parse_args([*mc, "--reward-prior-check", "3"])[1].reward_prior_check == 3.0
+    assert train.parse_args([*mc, "--reward-prior-check", "None"])[1].reward_prior_check is None
+    _, cfg = train.parse_args(
+        [*mc, "--cmaes.popsize", "5", "--hidden", "4", "4", "--episodes", "6"]
     )
-    with pytest.raises(ValueError, match="exclude each other"):
-        train.build_config(
-            train.parse_args([*mc, "--reward-prior-check", "3", "--no-reward-prior-check"])
-        )
-    with pytest.raises(ValueError, match="reward_prior_check"):
-        train.build_config(train.parse_args([*mc, "--reward-prior-check", "0"]))
+    assert cfg.cmaes.popsize == 5 and cfg.hidden == (4, 4) and cfg.episodes == 6
+    _, cfg = train.parse_args(["--no-belief-tracking", "--imagined-termination", "True"])
+    assert cfg.belief_tracking is False and cfg.imagined_termination is True
+    # every field of the config is a flag, nested ones with their prefix
+    import dataclasses
+
+    help_text = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), *mc, "--help"],
+        capture_output=True, text=True, timeout=120,
+    ).stdout  # fmt: skip
+    for f in dataclasses.fields(BPSConfig):
+        if f.name not in ("cmaes", "reward_prior"):
+            assert "--" + f.name.replace("_", "-") in help_text, f.name
+    assert "--cmaes.popsize" in help_text and "--reward-prior.lengthscale" in help_text
+    with pytest.raises(SystemExit):
+        train.parse_args([*mc, "--reward-prior-check", "0"])  # the config's own check
+    with pytest.raises(SystemExit):
+        train.parse_args(["--shared-covariance", "no"])  # no string booleans

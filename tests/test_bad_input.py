@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from agents import BayesPolicySearchAgent
-from bayes_policy_search.config import BPSConfig, thesis_config
+from bayes_policy_search import BPSConfig, thesis_config
 from bayes_policy_search.evaluation import run_episode
 from bayes_policy_search.models import BLRRegressor, RandomFourierFeatures
 from bayes_policy_search.optim.cmaes import CMAESConfig

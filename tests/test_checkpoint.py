@@ -21,7 +21,7 @@ def _state(agent):
     return (
         [h["return"] for h in agent.history],
         agent.policy.get_flat(),
-        [a.copy() for a in agent.data["obs"]],
+        [a.copy() for a in agent.world.data["obs"]],
     )
 
 
@@ -103,7 +103,8 @@ def test_kill_9_then_resume_equals_uninterrupted(tmp_path, kill_after_episodes):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     (run_dir,) = list(logdir.iterdir())
-    subprocess.run(_train_cmd(logdir, "--resume", str(run_dir)), check=True, timeout=300)
+    resume = [sys.executable, str(ROOT / "scripts" / "train.py"), "--resume", str(run_dir)]
+    subprocess.run([*resume, "--quiet"], check=True, timeout=300)
     r1, p1 = _final_returns(ref_dir)
     r2, p2 = _final_returns(run_dir)
     assert r1 == r2 and torch.equal(p1, p2)
@@ -118,7 +119,7 @@ def test_kill_9_then_resume_equals_uninterrupted(tmp_path, kill_after_episodes):
 _KILL_WORKER = r"""
 import os, signal, sys
 import torch
-import agents.bps as bps
+import agents.persistence as persistence
 from agents import BayesPolicySearchAgent
 from tests.test_agent import tiny, tiny_train_cmd
 
@@ -131,7 +132,7 @@ def die():
 
 
 if phase == "fit":  # during the third epoch's model fit
-    orig_fit, calls = agent.dynamics.fit, [0]
+    orig_fit, calls = agent.world.dynamics.fit, [0]
 
     def fit(*a, **k):
         calls[0] += 1
@@ -139,21 +140,21 @@ if phase == "fit":  # during the third epoch's model fit
             die()
         return orig_fit(*a, **k)
 
-    agent.dynamics.fit = fit
+    agent.world.dynamics.fit = fit
 elif phase == "cmaes":  # mid-CMA-ES of the third episode's epoch
     agent.callback = lambda ev, info: (
         die() if ev == "generation" and info["episode"] == 2 and info["generation"] == 1 else None)
 elif phase == "episode":  # mid real episode 3: after episode 2's 25-step evaluation, step 10
-    orig_observe, steps = agent.observe, [0]
+    orig_predict, steps = agent.predict, [0]
 
-    def observe(*a):
+    def predict(*a, **k):
         if agent.num_episodes == 2:
             steps[0] += 1
             if steps[0] == 25 + 10:
                 die()
-        return orig_observe(*a)
+        return orig_predict(*a, **k)
 
-    agent.observe = observe
+    agent.predict = predict
 elif phase == "write":  # half-way through writing the third checkpoint
     orig_save, saves = torch.save, [0]
 
@@ -168,7 +169,7 @@ elif phase == "write":  # half-way through writing the third checkpoint
             die()
         return orig_save(obj, f, *a, **k)
 
-    bps.torch.save = save
+    persistence.torch.save = save
 agent.learn(checkpoint_dir=directory)
 """
 

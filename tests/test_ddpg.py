@@ -8,7 +8,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from agents import BayesPolicySearchAgent
 from agents.ddpg import DDPGAgent, DDPGConfig
 from bayes_policy_search.envs import make_env
-from bayes_policy_search.evaluation import run_episode
+from bayes_policy_search.evaluation import evaluate, run_episode
 from tests.test_agent import tiny
 
 TINY = DDPGConfig(
@@ -42,16 +42,43 @@ def test_ddpg_same_seed_identical():
 def test_sb3_evaluate_policy_equals_our_harness(which):
     if which == "ddpg":
         agent = DDPGAgent("Pendulum-v1", TINY, seed=0).learn(episodes=1)
-    else:  # without belief input the harness's live belief cannot change the actions
+    else:  # belief input on (the default): the belief travels in predict's state
         agent = BayesPolicySearchAgent(
-            "Pendulum-v1", tiny(belief_input=False, eval_episodes=0, max_episode_steps=None)
+            "Pendulum-v1", tiny(eval_episodes=0, max_episode_steps=None)
         ).learn()
-    for seed in (10_000, 10_001):
+        assert agent.world.embedding is not None
+    seeds = [10_000, 10_001]
+    sb3 = []
+    for seed in seeds:
         vec = DummyVecEnv([lambda: make_env("Pendulum-v1")])
         vec.seed(seed)
-        sb3_mean, _ = evaluate_policy(agent, vec, n_eval_episodes=1)
+        sb3.append(evaluate_policy(agent, vec, n_eval_episodes=1)[0])
         ours = run_episode(make_env("Pendulum-v1"), agent, seed=seed).total_return
-        assert sb3_mean == pytest.approx(ours, rel=1e-5, abs=1e-4)
+        # SB3's VecEnv sums the rewards in float32
+        assert sb3[-1] == pytest.approx(ours, rel=1e-5, abs=1e-4)
+    # and the lockstep harness the agents use after every episode scores the same
+    envs = [make_env("Pendulum-v1") for _ in seeds]
+    lockstep = evaluate(agent, envs[0], seeds=seeds, envs=envs).returns
+    np.testing.assert_allclose(lockstep, sb3, rtol=1e-5, atol=1e-4)
+
+
+def test_ddpg_never_evaluates_on_its_training_env():
+    env = make_env("Pendulum-v1")
+    agent = DDPGAgent(env, TINY, seed=0)
+    assert agent.env is env and agent.eval_env.unwrapped is not env.unwrapped
+    agent.learn(episodes=3)  # an evaluation after every episode (eval_every=1)
+    assert [h["steps"] for h in agent.history] == [200, 200, 200]
+    with pytest.raises(ValueError, match="separate"):
+        DDPGAgent(env, TINY, eval_env=env)
+
+
+def test_ddpg_save_load_any_file_name(tmp_path):
+    agent = DDPGAgent("Pendulum-v1", TINY, seed=0)
+    agent.save(tmp_path / "x.pt")
+    assert (tmp_path / "x.pt").is_file()
+    loaded = DDPGAgent.load(tmp_path / "x.pt", config=TINY)
+    obs = np.zeros((2, 3), dtype=np.float32)
+    assert np.array_equal(agent.predict(obs)[0], loaded.predict(obs)[0])
 
 
 def test_ddpg_bad_input():

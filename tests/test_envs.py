@@ -13,13 +13,8 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from bayes_policy_search.envs import (
-    EnvSpec,
-    ShapedRewardWrapper,
-    check_env_spaces,
-    get_env_spec,
-    make_env,
-)
+from bayes_policy_search.envs import ShapedRewardWrapper, check_env_spaces, make_env
+from bayes_policy_search.tasks import Task, get_task
 
 THESIS_DIMS = {
     "Pendulum-v1": (3, 1),
@@ -51,7 +46,7 @@ def _t(x: np.ndarray | list[float]) -> torch.Tensor:
 
 def _reward(env_id: str, s: np.ndarray, a: np.ndarray, s_next: np.ndarray) -> np.ndarray:
     """The spec's reward_fn on stacked float64 transitions."""
-    reward_fn = get_env_spec(env_id).reward_fn
+    reward_fn = get_task(env_id).reward_fn
     assert reward_fn is not None
     return reward_fn(_t(s), _t(a), _t(s_next)).numpy()
 
@@ -127,7 +122,7 @@ def test_mountain_car_reward_matches_env(env_factory: Callable[..., gymnasium.En
     assert np.mean(np.abs(a) > 1.0) > 0.3  # the env penalises the unclipped action
     r_fn = _reward("MountainCarContinuous-v0", s, a, s_next)
     np.testing.assert_allclose(r_fn, np.array(r_list), rtol=0, atol=1e-10)
-    terminal = get_env_spec("MountainCarContinuous-v0").terminal_fn
+    terminal = get_task("MountainCarContinuous-v0").terminal_fn
     t_fn = terminal(*(torch.as_tensor(v, dtype=torch.float64) for v in (s, a, s_next)))
     np.testing.assert_array_equal(t_fn.numpy(), term)
 
@@ -177,9 +172,9 @@ def test_inverted_double_pendulum_reward_matches_env(
 
 def test_shaped_inverted_pendulum_reward(env_factory: Callable[..., gymnasium.Env]) -> None:
     env_id = "InvertedPendulumBulletEnv-v0"
-    spec = get_env_spec(env_id)
-    assert spec.shaped and spec.reward_inputs == "sas"
-    env = ShapedRewardWrapper(env_factory(env_id))
+    task = get_task(env_id)
+    assert task.shaped and task.reward_inputs == "sas"
+    env = task.wrap(env_factory(env_id))
     robot = env.unwrapped.robot
     rng = np.random.default_rng(3)
     env.reset(seed=3)
@@ -221,7 +216,7 @@ def test_terminal_fn_matches_env(env_factory: Callable[..., gymnasium.Env], env_
     d = _random_transitions(env, seed, 1.0, after=lambda: probe(robot))
     term = d["term"]
     assert term.sum() >= 10 and (~term).sum() >= 100
-    fn = get_env_spec(env_id).terminal_fn
+    fn = get_task(env_id).terminal_fn
     t_fn = fn(*(torch.as_tensor(d[k]) for k in ("s", "a", "s_next"))).numpy()
     near = near_fn(d["after"])
     assert (~near).sum() >= 100
@@ -229,7 +224,7 @@ def test_terminal_fn_matches_env(env_factory: Callable[..., gymnasium.Env], env_
 
 
 def test_check_env_passes_for_shaped_wrapper(env_factory: Callable[..., gymnasium.Env]) -> None:
-    env = ShapedRewardWrapper(env_factory("InvertedPendulumBulletEnv-v0"))
+    env = get_task("InvertedPendulumBulletEnv-v0").wrap(env_factory("InvertedPendulumBulletEnv-v0"))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env, skip_render_check=True)
@@ -239,16 +234,16 @@ def test_check_env_passes_for_shaped_wrapper(env_factory: Callable[..., gymnasiu
 
 
 def test_shaped_wrapper_errors(env_factory: Callable[..., gymnasium.Env]) -> None:
-    env = ShapedRewardWrapper(env_factory("Pendulum-v1"))
+    env = ShapedRewardWrapper(env_factory("Pendulum-v1"), get_task("Pendulum-v1").reward_fn)
     with pytest.raises(gymnasium.error.ResetNeeded):
         env.step(np.zeros(1, dtype=np.float32))
     with pytest.raises(ValueError, match="reward_fn"):
-        ShapedRewardWrapper(gymnasium.make("Acrobot-v1"))
+        ShapedRewardWrapper(gymnasium.make("Acrobot-v1"), None)
 
 
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "InvertedDoublePendulumBulletEnv-v0"])
 def test_reward_fn_is_batched_and_keeps_dtype(env_id: str) -> None:
-    reward_fn = get_env_spec(env_id).reward_fn
+    reward_fn = get_task(env_id).reward_fn
     assert reward_fn is not None
     S, A = THESIS_DIMS[env_id]
     gen = torch.Generator().manual_seed(0)
@@ -308,7 +303,7 @@ def test_start_states_lie_in_reset_support(
 ) -> None:
     support, col, (low, high) = START_CASES[env_id]
     env = env_factory(env_id)
-    start_state_fn = get_env_spec(env_id).start_state_fn
+    start_state_fn = get_task(env_id).start_state_fn
     assert start_state_fn is not None
     S, _ = check_env_spaces(env)
 
@@ -330,7 +325,7 @@ def test_start_states_lie_in_reset_support(
 
 
 def test_start_state_fn_argument_errors() -> None:
-    start_state_fn = get_env_spec("Pendulum-v1").start_state_fn
+    start_state_fn = get_task("Pendulum-v1").start_state_fn
     assert start_state_fn is not None
     with pytest.raises(ValueError, match="non-negative int"):
         start_state_fn(-1, torch.Generator())
@@ -339,7 +334,7 @@ def test_start_state_fn_argument_errors() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# make_env, check_env_spaces, get_env_spec
+# make_env, check_env_spaces, get_task
 
 
 @pytest.mark.parametrize("env_id", list(THESIS_DIMS))
@@ -363,7 +358,7 @@ def test_make_env_unknown_id_suggests(bad_id: str, suggestion: str) -> None:
         make_env(bad_id)
     assert suggestion in str(info.value)
     with pytest.raises(ValueError, match="Unknown environment id"):
-        get_env_spec(bad_id)
+        get_task(bad_id)
 
 
 def test_make_env_rejects_discrete_actions() -> None:
@@ -393,14 +388,39 @@ def test_check_env_spaces_errors() -> None:
         check_env_spaces(object())
 
 
-def test_get_env_spec() -> None:
+def test_get_task() -> None:
     for env_id in THESIS_DIMS:
-        spec = get_env_spec(env_id)
-        assert spec.env_id == env_id
-        assert spec.reward_fn is not None and spec.start_state_fn is not None
-        assert spec.shaped == (env_id == "InvertedPendulumBulletEnv-v0")
-    assert get_env_spec("Pendulum-v1").reward_inputs == "sa"
-    assert get_env_spec("MountainCarContinuous-v0").reward_inputs == "sas"
-    assert get_env_spec("Acrobot-v1") == EnvSpec("Acrobot-v1", None, None)
+        task = get_task(env_id)
+        assert task.env_id == env_id
+        assert task.reward_fn is not None and task.start_state_fn is not None
+        assert task.shaped == (env_id == "InvertedPendulumBulletEnv-v0")
+        assert len(task.target_state) == THESIS_DIMS[env_id][0]
+    assert get_task("Pendulum-v1").reward_inputs == "sa"
+    assert get_task("MountainCarContinuous-v0").reward_inputs == "sas"
+    bare = get_task("Acrobot-v1")
+    assert bare.reward_fn is None and bare.terminal_fn is None and bare.settings == {}
     with pytest.raises(ValueError, match="reward_inputs"):
-        EnvSpec("Pendulum-v1", None, None, reward_inputs="s")
+        Task("Pendulum-v1", reward_inputs="s")
+    with pytest.raises(ValueError, match="goal_velocity"):
+        get_task("MountainCarContinuous-v0", goal_velocity=0.1)
+
+
+def test_task_make_kwargs_reach_the_env() -> None:
+    task = get_task("Pendulum-v1", g=12.0)
+    assert task.make_env().unwrapped.g == 12.0
+    assert task.config().horizon == 35  # the thesis settings still apply
+
+
+def test_shaping_is_the_same_for_an_env_object_and_an_id(env_factory) -> None:
+    env_id = "InvertedPendulumBulletEnv-v0"
+    from_id = get_task(env_id).make_env()
+    task = Task.from_env(env_factory(env_id))
+    from_object = task.wrap(env_factory(env_id))
+    assert isinstance(from_id, ShapedRewardWrapper) and isinstance(from_object, ShapedRewardWrapper)
+    assert task.wrap(from_object) is from_object  # never shaped twice
+    returns = []
+    for env in (from_id, from_object):
+        env.reset(seed=1)
+        returns.append([env.step(np.full(1, 0.3, np.float32))[1] for _ in range(5)])
+    np.testing.assert_allclose(returns[0], returns[1], rtol=1e-12)
+    from_id.close()

@@ -32,7 +32,7 @@ def test_fit_recovers_noise_level():
 def test_thesis_fig_2_2_uncertainty_inside_and_outside_data():
     x, y = _sinc_data()
     m = BLRRegressor(1, 1, num_features=100)
-    m.fit(x, y, restarts=2, generator=torch.Generator().manual_seed(0))
+    m.fit(x, y)
     inside = torch.linspace(-3.8, 3.8, 50, dtype=f64).unsqueeze(-1)
     outside = torch.cat([torch.linspace(-6, -4.5, 10), torch.linspace(4.5, 6, 10)]).to(f64)
     mean_in, var_in = m.predict(inside, include_noise=False)

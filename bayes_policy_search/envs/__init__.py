@@ -1,28 +1,10 @@
-"""Env ids, torch reward functions, reset distributions, shaping wrappers, pybullet registration.
-
-``make_env`` builds a checked gymnasium env, ``check_env_spaces`` validates one a user built,
-``get_env_spec`` says what is known about an id (reward function, start states), and
-``ShapedRewardWrapper`` swaps the env reward for a shaping such as InvertedPendulum's cos(angle).
-"""
+"""Env-level pieces: id resolution and checked construction, torch reward/termination/reset
+functions of the thesis envs (``rewards``), and the reward-shaping wrapper. What the method
+knows about a task as a whole lives in :mod:`bayes_policy_search.tasks`."""
 
 from __future__ import annotations
 
-from bayes_policy_search.envs.registry import (
-    EnvSpec,
-    RewardFn,
-    StartStateFn,
-    check_env_spaces,
-    get_env_spec,
-    make_env,
-)
+from bayes_policy_search.envs.registry import check_env_spaces, make_env, resolve_id
 from bayes_policy_search.envs.wrappers import ShapedRewardWrapper
 
-__all__ = [
-    "EnvSpec",
-    "RewardFn",
-    "ShapedRewardWrapper",
-    "StartStateFn",
-    "check_env_spaces",
-    "get_env_spec",
-    "make_env",
-]
+__all__ = ["ShapedRewardWrapper", "check_env_spaces", "make_env", "resolve_id"]

@@ -1,98 +1,13 @@
-"""Env ids, known specs, and checked construction."""
+"""Env ids and checked construction: id resolution (with close matches), space checks."""
 
 from __future__ import annotations
 
 import difflib
 import importlib
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
 import numpy as np
-import torch
-from torch import Tensor
-
-from bayes_policy_search.envs import rewards
-
-RewardFn = Callable[[Tensor, Tensor, Tensor], Tensor]
-StartStateFn = Callable[[int, torch.Generator], Tensor]
-
-_REWARD_INPUTS = ("sa", "sas")
-
-
-@dataclass(frozen=True)
-class EnvSpec:
-    """What the library knows about an env beyond its gymnasium spaces."""
-
-    env_id: str
-    """The gymnasium id."""
-    reward_fn: RewardFn | None
-    """(s (..., S), a (..., A), s_next (..., S)) -> r (...,), pure torch; None: learn it."""
-    start_state_fn: StartStateFn | None
-    """(P, generator) -> (P, S) float64 CPU reset observations; None: use observed ones."""
-    reward_inputs: str = "sa"
-    """Which arguments the true reward depends on: "sa" or "sas"."""
-    shaped: bool = False
-    """True when reward_fn is a shaping, i.e. differs from the env's own reward."""
-    terminal_fn: RewardFn | None = None
-    """(s, a, s_next) -> (...,) bool, the env's ``terminated`` (goal reached); None: unknown."""
-
-    def __post_init__(self) -> None:
-        if self.reward_inputs not in _REWARD_INPUTS:
-            raise ValueError(
-                f"EnvSpec({self.env_id!r}): reward_inputs must be one of {_REWARD_INPUTS}, got "
-                f"{self.reward_inputs!r}; use 'sas' when the reward depends on s_next."
-            )
-        if self.shaped and self.reward_fn is None:
-            raise ValueError(
-                f"EnvSpec({self.env_id!r}): shaped=True needs a reward_fn; pass the shaping "
-                f"function or set shaped=False."
-            )
-
-
-_KNOWN_SPECS: dict[str, EnvSpec] = {
-    spec.env_id: spec
-    for spec in (
-        EnvSpec(
-            "Pendulum-v1",
-            rewards.pendulum_reward,
-            rewards.pendulum_start_states,
-            reward_inputs="sa",
-        ),
-        EnvSpec(
-            "MountainCarContinuous-v0",
-            rewards.mountain_car_reward,
-            rewards.mountain_car_start_states,
-            reward_inputs="sas",
-            terminal_fn=rewards.mountain_car_terminal,
-        ),
-        # The env pays +1 per step; cos(pole angle) is the thesis's shaping (4.2).
-        EnvSpec(
-            "InvertedPendulumBulletEnv-v0",
-            rewards.cos_pole_angle_reward,
-            rewards.inverted_pendulum_start_states,
-            reward_inputs="sas",
-            shaped=True,
-            terminal_fn=rewards.inverted_pendulum_terminal,
-        ),
-        # Not a thesis task; its true reward is the same cos(pole angle).
-        EnvSpec(
-            "InvertedPendulumSwingupBulletEnv-v0",
-            rewards.cos_pole_angle_reward,
-            rewards.inverted_pendulum_swingup_start_states,
-            reward_inputs="sas",
-        ),
-        # The reward is a function of the pre-step state only (see rewards.py).
-        EnvSpec(
-            "InvertedDoublePendulumBulletEnv-v0",
-            rewards.inverted_double_pendulum_reward,
-            rewards.inverted_double_pendulum_start_states,
-            reward_inputs="sa",
-            terminal_fn=rewards.inverted_double_pendulum_terminal,
-        ),
-    )
-}
 
 
 def _import_pybullet_envs() -> None:
@@ -106,7 +21,7 @@ def _import_pybullet_envs() -> None:
         ) from e
 
 
-def _resolve_id(env_id: str) -> str:
+def resolve_id(env_id: str) -> str:
     """The registry id for env_id (importing modules it names); ValueError if unknown."""
     if not isinstance(env_id, str) or not env_id:
         raise ValueError(
@@ -143,21 +58,6 @@ def _resolve_id(env_id: str) -> str:
         f"Unknown environment id {env_id!r}: it is not in gymnasium's registry; {hint} "
         f"(register your own env with gymnasium.register first)."
     )
-
-
-def get_env_spec(env_id: str) -> EnvSpec:
-    """The known spec for env_id, or ``EnvSpec(env_id, None, None)`` for another gymnasium id.
-
-    Known: 'Pendulum-v1', 'MountainCarContinuous-v0', 'InvertedPendulumBulletEnv-v0' (reward
-    shaped to cos of the pole angle, thesis 4.2), 'InvertedDoublePendulumBulletEnv-v0', and
-    'InvertedPendulumSwingupBulletEnv-v0'. A spec describes the env made with its default
-    arguments (e.g. MountainCar's goal_velocity=0). Raises ValueError for an unknown id.
-    """
-    name = _resolve_id(env_id)
-    known = _KNOWN_SPECS.get(name)
-    if known is None:
-        return EnvSpec(env_id, None, None)
-    return known
 
 
 def _env_name(env: Any) -> str:
@@ -221,7 +121,7 @@ def make_env(env_id: str, **kwargs: Any) -> gymnasium.Env:
     Ids containing 'Bullet' import pybullet-envs-gymnasium first, which registers them. Raises
     ValueError for an unknown id (with close matches), non-Box or non-1-D spaces.
     """
-    name = _resolve_id(env_id)
+    name = resolve_id(env_id)
     env = gymnasium.make(name, **kwargs)
     try:
         check_env_spaces(env)

@@ -2,39 +2,32 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, SupportsFloat
 
 import gymnasium
 import numpy as np
 import torch
+from torch import Tensor
 
-from bayes_policy_search.envs.registry import RewardFn, get_env_spec
+RewardFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 
 
 class ShapedRewardWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """Replace the env reward by ``reward_fn(s, a, s_next)`` (float64, on the CPU).
 
-    The env's own reward goes to ``info["original_reward"]``. With ``reward_fn=None`` the
-    env's known spec supplies it (``get_env_spec(env.spec.id).reward_fn``), e.g. cos of the
-    pole angle for InvertedPendulumBulletEnv-v0 (thesis 4.2).
+    The env's own reward goes to ``info["original_reward"]`` (e.g. InvertedPendulumBulletEnv-v0,
+    whose +1 per step the thesis shapes to cos of the pole angle, 4.2; ``tasks.Task.wrap``).
     """
 
-    def __init__(self, env: gymnasium.Env, reward_fn: RewardFn | None = None) -> None:
+    def __init__(self, env: gymnasium.Env, reward_fn: RewardFn) -> None:
         gymnasium.utils.RecordConstructorArgs.__init__(self, reward_fn=reward_fn)
         gymnasium.Wrapper.__init__(self, env)
-        if reward_fn is None:
-            env_id = getattr(env.spec, "id", None)
-            if env_id is None:
-                raise ValueError(
-                    "ShapedRewardWrapper: reward_fn=None needs an env made by gymnasium.make "
-                    "(its spec names the id); pass reward_fn explicitly."
-                )
-            reward_fn = get_env_spec(env_id).reward_fn
-            if reward_fn is None:
-                raise ValueError(
-                    f"ShapedRewardWrapper: no known reward function for {env_id!r}; pass "
-                    f"reward_fn(s, a, s_next) explicitly."
-                )
+        if not callable(reward_fn):
+            raise ValueError(
+                f"ShapedRewardWrapper: reward_fn must be callable (s, a, s_next) -> r, "
+                f"received {type(reward_fn).__name__}"
+            )
         self._reward_fn = reward_fn
         self._last_obs: np.ndarray | None = None
 

@@ -56,10 +56,6 @@ class BLRPosterior:
     def ridge(self) -> Tensor:
         return self.noise_var / self.prior_var
 
-    def precision(self) -> Tensor:
-        """``A = L L^T`` (..., D, D)."""
-        return self.chol @ self.chol.transpose(-1, -2)
-
     def to(self, *args, **kwargs) -> BLRPosterior:
         return BLRPosterior(*(getattr(self, f).to(*args, **kwargs) for f in _FIELDS))
 
@@ -170,11 +166,6 @@ def posterior_mean(post: BLRPosterior) -> Tensor:
     return torch.cholesky_solve(post.phi_t_y, post.chol)
 
 
-def posterior_covariance(post: BLRPosterior) -> Tensor:
-    """``V_N = noise_var A^-1``: ``(..., D, D)`` (thesis 3.1)."""
-    return post.noise_var[..., None, None] * torch.cholesky_inverse(post.chol)
-
-
 def predict(
     post: BLRPosterior, phi: Tensor, *, include_noise: bool = True
 ) -> tuple[Tensor, Tensor]:
@@ -192,21 +183,6 @@ def predict(
     quad = z.pow(2).sum(-2)
     var = post.noise_var[..., None] * ((1.0 + quad) if include_noise else quad)
     return mean, var
-
-
-def sample_weights(
-    post: BLRPosterior, num_samples: int, generator: torch.Generator | None = None
-) -> Tensor:
-    """Weights ``w ~ N(w_N, V_N)``: ``(num_samples, ..., D, M)``."""
-    if num_samples < 1:
-        raise ValueError(f"num_samples must be >= 1, received {num_samples}")
-    mean = posterior_mean(post)
-    eps = torch.randn(
-        (num_samples, *mean.shape), generator=generator, dtype=mean.dtype, device=mean.device
-    )
-    # w = w_N + sigma L^-T eps has covariance sigma^2 (L L^T)^-1 = V_N.
-    noise = torch.linalg.solve_triangular(post.chol.transpose(-1, -2), eps, upper=True)
-    return mean + post.noise_var.sqrt()[..., None, None] * noise
 
 
 def log_marginal_likelihood(post: BLRPosterior) -> Tensor:

@@ -31,7 +31,6 @@ class FitResult:
 
     nll_per_point: float  # negative log marginal likelihood / (N * O), normalised units
     iterations: int
-    restarts: int
 
 
 class BLRRegressor(nn.Module):
@@ -217,15 +216,12 @@ class BLRRegressor(nn.Module):
         *,
         fit_hyperparameters: bool = True,
         iterations: int = 100,
-        restarts: int = 0,
-        generator: torch.Generator | None = None,
     ) -> FitResult:
         """Fit normalisation, hyperparameters (optional) and the posterior to ``x (N, in_dim)``,
         ``y (N, O)``.
 
-        ``iterations`` bounds the L-BFGS iterations; ``restarts`` extra searches start from
-        log length-scales perturbed by N(0, 1) draws from ``generator``; the best LML wins.
-        The search starts from the current hyperparameters (a warm start when refitting).
+        ``iterations`` bounds the L-BFGS iterations. The search starts from the current
+        hyperparameters (a warm start when refitting).
         """
         x = self._check_x(x)
         y = torch.as_tensor(y)
@@ -237,10 +233,8 @@ class BLRRegressor(nn.Module):
             )
         if x.shape[0] < 1:
             raise ValueError("x and y must hold at least one data point, received N = 0")
-        if iterations < 0 or restarts < 0:
-            raise ValueError(
-                f"iterations and restarts must be >= 0, received {iterations}, {restarts}"
-            )
+        if iterations < 0:
+            raise ValueError(f"iterations must be >= 0, received {iterations}")
         blr._check_finite("x", x)
         blr._check_finite("y", y)
         x = x.to(torch.float64)
@@ -262,29 +256,11 @@ class BLRRegressor(nn.Module):
             self.log_noise_excess,
         ]
         if fit_hyperparameters and iterations > 0:
-            start = [p.detach().clone() for p in params]
-            best_val, best = math.inf, start
-            for r in range(restarts + 1):
-                with torch.no_grad():
-                    for p, s in zip(params, start):
-                        p.copy_(s)
-                    if r > 0:
-                        noise = torch.randn(
-                            self.features.log_lengthscale.shape,
-                            generator=generator,
-                            dtype=torch.float64,
-                        )
-                        self.features.log_lengthscale.add_(noise)
-                val = self._lbfgs(params, xn, tn, iterations) / n_points
-                if val < best_val:
-                    best_val, best = val, [p.detach().clone() for p in params]
-            with torch.no_grad():
-                for p, b in zip(params, best):
-                    p.copy_(b)
+            self._lbfgs(params, xn, tn, iterations)
         with torch.no_grad():
             self.posterior = self._posterior(xn, tn)
             nll = float(-blr.log_marginal_likelihood(self.posterior).sum()) / n_points
-        return FitResult(nll, iterations if fit_hyperparameters else 0, restarts)
+        return FitResult(nll, iterations if fit_hyperparameters else 0)
 
     def _lbfgs(self, params: list[nn.Parameter], xn: Tensor, tn: Tensor, iters: int) -> float:
         """Minimise the negative LML plus :meth:`hyperparameter_penalty` with L-BFGS (strong

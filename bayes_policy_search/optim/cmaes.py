@@ -13,11 +13,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import cma
 import numpy as np
 import torch
+
+from bayes_policy_search.validation import check_fields
 
 __all__ = ["CMAESConfig", "CMAESResult", "CMAESTrainer"]
 
@@ -33,19 +35,18 @@ class CMAESConfig:
     its mirroring draws from numpy's global RNG)."""
     generations: int = 60
     """Generations per ``optimize`` call; always run in full."""
-    report: str = "mean"
+    report: Literal["mean", "best"] = "mean"
     """Which vector ``optimize`` returns as ``theta``: "mean" is the final distribution mean
     (``es.result.xfavorite``), "best" the best candidate evaluated in that call."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.sigma0) and self.sigma0 > 0):
+        check_fields(self)
+        if self.sigma0 <= 0:
             raise ValueError(f"sigma0: expected a finite value > 0, got {self.sigma0!r}")
-        if not isinstance(self.popsize, int) or self.popsize < 3:
+        if self.popsize < 3:
             raise ValueError(f"popsize: expected an integer >= 3, got {self.popsize!r}")
-        if not isinstance(self.generations, int) or self.generations < 1:
+        if self.generations < 1:
             raise ValueError(f"generations: expected an integer >= 1, got {self.generations!r}")
-        if self.report not in ("mean", "best"):
-            raise ValueError(f"report: expected 'mean' or 'best', got {self.report!r}")
 
 
 @dataclass
@@ -61,10 +62,6 @@ class CMAESResult:
     history: list[dict[str, Any]] = field(default_factory=list)
     """Per generation: ``generation`` (0-based within the call), ``best`` and ``mean`` of the
     finite fitness values, ``sigma`` after the update, ``n_nonfinite`` candidates."""
-    means: list[np.ndarray] = field(default_factory=list)
-    """Per generation, the (n,) distribution mean after its update (``means[-1]`` is
-    ``es.mean`` at the end; ``theta`` for ``report="mean"`` is cma's ``xfavorite``, the same
-    vector for the default, non-noise-handling options)."""
 
 
 # cma's termination criteria, all switched off: the budget loop in ``optimize`` decides, and a
@@ -168,7 +165,6 @@ class CMAESTrainer:
         es = cma.CMAEvolutionStrategy(x0, cfg.sigma0, self._options())
 
         history: list[dict[str, Any]] = []
-        means: list[np.ndarray] = []
         best_theta = x0.copy()
         best_fitness = -math.inf
         for gen in range(cfg.generations):
@@ -206,7 +202,6 @@ class CMAESTrainer:
                 "n_nonfinite": n_nonfinite,
             }
             history.append(entry)
-            means.append(np.array(es.mean, dtype=np.float64))
             if callback is not None:
                 callback(dict(entry))
 
@@ -219,7 +214,6 @@ class CMAESTrainer:
             best_theta=best_theta,
             best_fitness=best_fitness,
             history=history,
-            means=means,
         )
 
     def random_start(self, n: int, std: float = 1.0) -> np.ndarray:

@@ -1,0 +1,148 @@
+"""Policy search (Algorithm 2, line 5): CMA-ES on the imagined return of thesis eq. 3.3, with
+restarts, restart judging and the incumbent check, on rollout engines it is handed.
+
+Common random numbers: every candidate of a generation sees the same start states and noise.
+The judging of restarts and of the incumbent uses fresh draws, independent of the ones CMA-ES
+selected on, so no score carries the optimiser's selection bias.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from bayes_policy_search.config import BPSConfig
+from bayes_policy_search.optim.cmaes import CMAESTrainer
+from bayes_policy_search.rollout import RolloutEngine
+
+StartSampler = Callable[[int, torch.Generator], Tensor]
+
+
+class PolicySearch:
+    """One epoch's policy search.
+
+    Args:
+        config: the agent's config (``cmaes``, ``particles``, ``restarts``, ``keep_incumbent``,
+            ``incumbent_margin``, ``eval_particles``).
+        cmaes: the CMA-ES trainer (owns its RNG).
+        generator: the stream of start states and rollout noise.
+        sample_starts: ``(P, generator) -> (P, S)`` start states of imagined rollouts.
+    """
+
+    def __init__(
+        self,
+        config: BPSConfig,
+        cmaes: CMAESTrainer,
+        generator: torch.Generator,
+        sample_starts: StartSampler,
+    ) -> None:
+        self.config, self.cmaes = config, cmaes
+        self.generator, self.sample_starts = generator, sample_starts
+
+    def run(
+        self,
+        x0: Tensor,
+        engine: RolloutEngine,
+        judge_engine: RolloutEngine,
+        *,
+        check_incumbent: bool,
+        on_generation: Callable[[dict[str, Any]], None] | None = None,
+    ) -> tuple[Tensor, dict[str, float]]:
+        """CMA-ES from ``x0 (n,)`` (warm start) plus ``config.restarts`` searches from fresh
+        weights, the best judged on ``judge_engine``; then, with ``check_incumbent``, the
+        check against ``x0``. Returns the chosen ``(n,)`` vector and ``cmaes/*`` scalars."""
+        c = self.config
+        reruns = [0]
+
+        def fitness(thetas: Tensor) -> Tensor:
+            s0 = self.sample_starts(c.particles, self.generator)
+            noise = engine.draw_noise(c.particles, self.generator)
+            res = engine.evaluate(thetas.to(engine.device), s0, noise)
+            reruns[0] += res.float64_rerun
+            return res.returns.to(torch.float64)
+
+        start = x0.detach().cpu().numpy()
+        result = self.cmaes.optimize(fitness, start, callback=on_generation)
+        theta = torch.as_tensor(result.theta, dtype=torch.float64)
+        scalars: dict[str, float] = {}
+        restarts = []
+        for _ in range(c.restarts):
+            r = self.cmaes.optimize(
+                fitness, self.cmaes.random_start(start.shape[0]), callback=on_generation
+            )
+            restarts.append(torch.as_tensor(r.theta, dtype=torch.float64))
+            if r.best_fitness > result.best_fitness:
+                result = r  # the logged fitness scalars follow the best search
+        if restarts:
+            theta, check = self.select_restart(theta, restarts, judge_engine)
+            scalars.update(check)
+        if check_incumbent:
+            theta, check = self.incumbent_check(x0.to(torch.float64), theta, judge_engine)
+            scalars.update(check)
+        last = result.history[-1]
+        scalars.update(
+            {
+                "cmaes/best_fitness": result.best_fitness,
+                "cmaes/mean_fitness": last["mean"],
+                "cmaes/sigma": last["sigma"],
+                "cmaes/nonfinite": float(sum(h["n_nonfinite"] for h in result.history)),
+                "cmaes/float64_reruns": float(reruns[0]),
+            }
+        )
+        return theta, scalars
+
+    def judge(self, thetas: list[Tensor], engine: RolloutEngine) -> Tensor:
+        """Imagined returns ``(len(thetas), eval_particles)`` of flat policies on one fresh
+        draw of start states and noise."""
+        P = self.config.eval_particles
+        s0 = self.sample_starts(P, self.generator)
+        noise = engine.draw_noise(P, self.generator)
+        stacked = torch.stack([torch.as_tensor(t) for t in thetas]).to(engine.device, torch.float64)
+        return engine.evaluate(stacked, s0, noise).particle_returns.cpu()
+
+    def incumbent_check(
+        self, incumbent: Tensor, candidate: Tensor, engine: RolloutEngine
+    ) -> tuple[Tensor, dict[str, float]]:
+        """The better of two flat policies (``config.keep_incumbent``). Ties go to the
+        candidate; with ``config.incumbent_margin`` > 0 it must win by that many standard
+        errors of the particle-wise difference (both run on the same starts and noise)."""
+        returns = self.judge([incumbent, candidate], engine)  # (2, P)
+        inc_ret, cand_ret = returns.mean(-1).tolist()
+        diff = returns[1] - returns[0]
+        se = float(diff.std() / math.sqrt(diff.numel())) if diff.numel() > 1 else 0.0
+        keep = inc_ret > cand_ret - self.config.incumbent_margin * se
+        keep = keep or not math.isfinite(cand_ret)
+        scalars = {
+            "cmaes/incumbent_return": inc_ret,
+            "cmaes/candidate_return": cand_ret,
+            "cmaes/incumbent_diff_se": se,
+            "cmaes/kept_incumbent": float(keep),
+        }
+        return (incumbent if keep else candidate).to(torch.float64), scalars
+
+    def select_restart(
+        self, warm: Tensor, restarts: list[Tensor], engine: RolloutEngine
+    ) -> tuple[Tensor, dict[str, float]]:
+        """The best of the warm-started search's result and the restarts' (``config.restarts``),
+        judged like :meth:`incumbent_check`; ties go to the warm-started one."""
+        rets = self.judge([warm, *restarts], engine).mean(-1).tolist()
+        finite = [r if math.isfinite(r) else -math.inf for r in rets]
+        i = int(np.argmax(finite))  # the first maximum: the warm start wins ties
+        scalars = {
+            "cmaes/warm_search_return": rets[0],
+            "cmaes/best_restart_return": max(finite[1:]),
+            "cmaes/took_restart": float(i > 0),
+        }
+        return ([warm, *restarts][i]).to(torch.float64), scalars
+
+    def imagined_return(self, theta: Tensor, s0: Tensor, engine: RolloutEngine) -> float:
+        """Mean imagined return of one policy from the start state ``s0 (S,)``."""
+        P = self.config.eval_particles
+        noise = engine.draw_noise(P, self.generator)
+        starts = s0.reshape(1, -1).expand(P, -1).to(torch.float64)
+        return float(engine.evaluate(theta.reshape(1, -1), starts, noise).returns[0])

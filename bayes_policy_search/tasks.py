@@ -1,0 +1,368 @@
+"""Tasks: one object per environment with everything the method needs beyond its spaces.
+
+A :class:`Task` holds the env factory (a gymnasium id with ``gymnasium.make`` keyword arguments,
+or a user's own factory), the reward as a torch function where it is known, the termination
+function, the reset distribution, the reward shaping the thesis applies (InvertedPendulum,
+4.2), which inputs the reward depends on, the target state of the baselines' saturating cost
+(PILCO, thesis 4.3) and the thesis settings (chapter 4) as config overrides. Shaping is applied
+by :meth:`Task.wrap`, the same way to an env the task makes and to an env object a user passes.
+
+    task = get_task("Pendulum-v1", g=12.0)        # a thesis task with make kwargs
+    task = Task.from_env(env, reward_fn=my_reward, terminal_fn=my_done)   # a user's env
+
+Function signatures (leading dims broadcast, pure torch, any float dtype):
+``reward_fn(s, a, s_next) -> r (...,)``, ``terminal_fn(s, a, s_next) -> (...,) bool``,
+``start_state_fn(P, generator) -> (P, S)`` float64 CPU draws of the reset observation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import gymnasium
+import numpy as np
+from torch import Tensor
+
+from bayes_policy_search.config import BPSConfig
+from bayes_policy_search.envs import rewards
+from bayes_policy_search.envs.registry import check_env_spaces, make_env, resolve_id
+from bayes_policy_search.envs.wrappers import ShapedRewardWrapper
+
+RewardFn = Callable[[Tensor, Tensor, Tensor], Tensor]
+TerminalFn = Callable[[Tensor, Tensor, Tensor], Tensor]
+StartStateFn = Callable[..., Tensor]
+
+__all__ = ["THESIS_TASKS", "Task", "get_task", "resolve_config", "resolve_task", "thesis_config"]
+
+
+def _frozen(d: Mapping[str, Any] | None) -> Mapping[str, Any]:
+    return MappingProxyType(dict(d or {}))
+
+
+@dataclass(frozen=True)
+class Task:
+    """What the library knows about one environment (see the module docstring)."""
+
+    env_id: str
+    """gymnasium id (or, for a user's env without one, its class name)"""
+    make_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    """keyword arguments of ``gymnasium.make`` (e.g. Pendulum's ``g=12.0``)"""
+    reward_fn: RewardFn | None = None
+    """the task's reward as a torch function of ``(s, a, s_next)``; None: unknown"""
+    terminal_fn: TerminalFn | None = None
+    """the env's ``terminated`` as a torch function of ``(s, a, s_next)``; None: unknown"""
+    start_state_fn: StartStateFn | None = None
+    """draws of the reset distribution; None: resample the observed initial states"""
+    reward_inputs: str = "sas"
+    """which arguments the reward depends on: "sa" or "sas" (the learned reward's inputs)"""
+    shaped: bool = False
+    """the env's own reward is replaced by ``reward_fn`` (thesis 4.2: InvertedPendulum)"""
+    target_state: tuple[float, ...] | None = None
+    """(S,) goal of the baselines' saturating cost ``1 - exp(-|W (x - x*)|^2 / (2 w^2))``"""
+    cost_weights: tuple[float, ...] | None = None
+    """(S,) diagonal of W in that cost (0 drops a dimension, e.g. a velocity); None: ones"""
+    cost_width: float = 0.5
+    """w in that cost"""
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    """the thesis settings of this task: overrides of :class:`BPSConfig`'s defaults"""
+    env_factory: Callable[[], gymnasium.Env] | None = None
+    """builds a fresh env without shaping (None with an id: ``gymnasium.make(env_id, **kw)``)"""
+    user_reward: bool = False
+    """``reward_fn`` came from the user (then the reward is known unless the config says)"""
+    user_terminal: bool = False
+    """``terminal_fn`` came from the user (then imagined rollouts end where it says)"""
+
+    def __post_init__(self) -> None:
+        if self.reward_inputs not in ("sa", "sas"):
+            raise ValueError(
+                f"Task({self.env_id!r}): reward_inputs must be 'sa' or 'sas', received "
+                f"{self.reward_inputs!r}; use 'sas' when the reward depends on s_next"
+            )
+        if self.shaped and self.reward_fn is None:
+            raise ValueError(f"Task({self.env_id!r}): shaped=True needs a reward_fn")
+        for name in ("reward_fn", "terminal_fn", "start_state_fn", "env_factory"):
+            value = getattr(self, name)
+            if value is not None and not callable(value):
+                raise ValueError(
+                    f"Task({self.env_id!r}): {name} must be callable or None, received "
+                    f"{type(value).__name__}"
+                )
+        object.__setattr__(self, "make_kwargs", _frozen(self.make_kwargs))
+        object.__setattr__(self, "settings", _frozen(self.settings))
+        for name in ("target_state", "cost_weights"):
+            value = getattr(self, name)
+            if value is not None:
+                arr = np.asarray(value, dtype=np.float64).reshape(-1)
+                if not np.all(np.isfinite(arr)):
+                    raise ValueError(f"Task({self.env_id!r}): {name} must be finite")
+                object.__setattr__(self, name, tuple(float(v) for v in arr))
+
+    # ------------------------------------------------------------------ envs
+    def make_env(self) -> gymnasium.Env:
+        """A fresh env of this task, shaped where the task shapes."""
+        if self.env_factory is not None:
+            env = self.env_factory()
+            check_env_spaces(env)
+        else:
+            env = make_env(self.env_id, **self.make_kwargs)
+        return self.wrap(env)
+
+    @property
+    def can_make_env(self) -> bool:
+        """Whether :meth:`make_env` can build more envs (an id or a factory is known)."""
+        return self.env_factory is not None or self.env_id in gymnasium.registry
+
+    def wrap(self, env: gymnasium.Env) -> gymnasium.Env:
+        """``env`` with this task's shaping applied (unchanged if it has none, or already)."""
+        if not self.shaped or _is_shaped(env):
+            return env
+        return ShapedRewardWrapper(env, self.reward_fn)
+
+    # ------------------------------------------------------------------ config
+    def config(self, **overrides: Any) -> BPSConfig:
+        """The thesis settings of this task with ``overrides`` (fields of BPSConfig)."""
+        return BPSConfig(env_id=self.env_id, **{**self.settings, **overrides})
+
+    # ------------------------------------------------------------------ user envs
+    @classmethod
+    def from_env(
+        cls,
+        env: gymnasium.Env,
+        *,
+        reward_fn: RewardFn | None = None,
+        terminal_fn: TerminalFn | None = None,
+        start_state_fn: StartStateFn | None = None,
+        reward_inputs: str | None = None,
+        target_state: Any = None,
+    ) -> Task:
+        """The task of an env object: a thesis task's knowledge where ``env.spec.id`` is one,
+        with the user's functions taking precedence; a fresh env comes from ``env.spec``."""
+        check_env_spaces(env)
+        spec = getattr(env, "spec", None)
+        env_id = getattr(spec, "id", None)
+        base = THESIS_TASKS.get(env_id) if env_id else None
+        if base is None:
+            name = env_id or type(env.unwrapped).__name__
+            base = cls(name)
+        factory = None
+        if spec is not None:
+            factory = _spec_factory(spec)
+        changes: dict[str, Any] = {"env_factory": factory}
+        if spec is not None and spec.kwargs:
+            changes["make_kwargs"] = dict(spec.kwargs)
+        if reward_fn is not None:
+            # the user's reward is the task's reward: no shaping of the env unless it is the
+            # thesis task's shaping itself
+            changes.update(reward_fn=reward_fn, user_reward=True, shaped=False)
+        if terminal_fn is not None:
+            changes.update(terminal_fn=terminal_fn, user_terminal=True)
+        if start_state_fn is not None:
+            changes["start_state_fn"] = start_state_fn
+        if reward_inputs is not None:
+            changes["reward_inputs"] = reward_inputs
+        if target_state is not None:
+            changes["target_state"] = target_state
+        return dataclasses.replace(base, **changes)
+
+
+def _spec_factory(spec: gymnasium.envs.registration.EnvSpec) -> Callable[[], gymnasium.Env]:
+    def factory() -> gymnasium.Env:
+        return gymnasium.make(spec)
+
+    return factory
+
+
+def _is_shaped(env: gymnasium.Env) -> bool:
+    while True:
+        if isinstance(env, ShapedRewardWrapper):
+            return True
+        inner = getattr(env, "env", None)
+        if inner is None or inner is env:
+            return False
+        env = inner
+
+
+# Thesis chapter 4 settings (DESIGN.md table) as overrides of BPSConfig's defaults, which are
+# Pendulum's. PyBullet: thesis 4.2 uses shared-covariance dynamics; D is not stated there, 100
+# is our choice.
+_BULLET: dict[str, Any] = {
+    "horizon": 150,
+    "particles": 7,
+    "features": 100,
+    "shared_covariance": True,
+    "reward_features": 100,
+    # not in the thesis, whose rollouts never end: imagined particles end where the real
+    # episode would (did better in 23 of 24 policy episodes, 3 seeds; issue notes)
+    "imagined_termination": True,
+}
+
+THESIS_TASKS: dict[str, Task] = {
+    task.env_id: task
+    for task in (
+        Task(
+            "Pendulum-v1",
+            reward_fn=rewards.pendulum_reward,
+            start_state_fn=rewards.pendulum_start_states,
+            reward_inputs="sa",
+            target_state=(1.0, 0.0, 0.0),
+            cost_weights=(1.0, 1.0, 0.0),  # chord distance of the unit pole's tip to upright
+            settings={
+                "horizon": 35,
+                "particles": 30,
+                "features": 50,
+                "reward_features": 150,
+                "incumbent_horizon": 200,  # the episode length: the check sees past H
+                "restarts": 1,  # a second search from fresh weights per epoch
+            },
+        ),
+        Task(
+            "MountainCarContinuous-v0",
+            reward_fn=rewards.mountain_car_reward,
+            terminal_fn=rewards.mountain_car_terminal,
+            start_state_fn=rewards.mountain_car_start_states,
+            reward_inputs="sas",
+            target_state=(rewards.MOUNTAIN_CAR_GOAL_POSITION, 0.0),
+            cost_weights=(1.0, 0.0),
+            cost_width=0.3,
+            settings={
+                "episodes": 3,
+                "horizon": 120,
+                "particles": 7,
+                "features": 50,
+                "reward_features": 50,
+                "imagined_termination": False,  # it made MountainCar worse (issue notes)
+                # the seed code's hand-set reward prior: fitted by LML on do-nothing data the
+                # reward model is sure the unexplored goal pays nothing (DESIGN.md)
+                "reward_prior": {},
+            },
+        ),
+        # The env pays +1 per step; cos(pole angle) is the thesis's shaping (4.2).
+        Task(
+            "InvertedPendulumBulletEnv-v0",
+            reward_fn=rewards.cos_pole_angle_reward,
+            terminal_fn=rewards.inverted_pendulum_terminal,
+            start_state_fn=rewards.inverted_pendulum_start_states,
+            reward_inputs="sas",
+            shaped=True,
+            target_state=(0.0, 0.0, 1.0, 0.0, 0.0),
+            cost_weights=(1.0, 0.0, 1.0, 1.0, 0.0),
+            settings=_BULLET,
+        ),
+        # The reward is a function of the pre-step state only (see envs/rewards.py).
+        Task(
+            "InvertedDoublePendulumBulletEnv-v0",
+            reward_fn=rewards.inverted_double_pendulum_reward,
+            terminal_fn=rewards.inverted_double_pendulum_terminal,
+            start_state_fn=rewards.inverted_double_pendulum_start_states,
+            reward_inputs="sa",
+            target_state=(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0),
+            cost_weights=(1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0),
+            settings=_BULLET,
+        ),
+        # Not a thesis task; its true reward is the same cos(pole angle).
+        Task(
+            "InvertedPendulumSwingupBulletEnv-v0",
+            reward_fn=rewards.cos_pole_angle_reward,
+            start_state_fn=rewards.inverted_pendulum_swingup_start_states,
+            reward_inputs="sas",
+            target_state=(0.0, 0.0, 1.0, 0.0, 0.0),
+            cost_weights=(1.0, 0.0, 1.0, 1.0, 0.0),
+            settings=_BULLET | {"imagined_termination": False},
+        ),
+    )
+}
+
+
+def get_task(env_id: str, **make_kwargs: Any) -> Task:
+    """The task of a gymnasium id: a thesis task where it is one, else a bare task (nothing
+    known beyond the spaces). ``make_kwargs`` go to ``gymnasium.make``; the known functions of
+    a thesis task describe the env with its default arguments, so kwargs that change its
+    reward or termination (MountainCar's ``goal_velocity``) are refused.
+    Raises ValueError for an unknown id (with close matches)."""
+    name = resolve_id(env_id)
+    if name == "MountainCarContinuous-v0" and "goal_velocity" in make_kwargs:
+        raise ValueError(
+            "get_task: goal_velocity changes MountainCar's termination and reward, which the "
+            "task's torch functions do not follow; build the env yourself and use "
+            "Task.from_env(env, reward_fn=..., terminal_fn=...)"
+        )
+    base = THESIS_TASKS.get(name) or Task(name)
+    return dataclasses.replace(base, make_kwargs=dict(make_kwargs)) if make_kwargs else base
+
+
+def thesis_config(env_id: str, **overrides: Any) -> BPSConfig:
+    """The thesis settings for ``env_id`` (BPSConfig's defaults for other ids, including the
+    name of a user's env that is not registered), with ``overrides`` (fields of
+    :class:`BPSConfig`)."""
+    if env_id in THESIS_TASKS or env_id in gymnasium.registry:
+        return get_task(env_id).config(**overrides)
+    return BPSConfig(env_id=env_id, **overrides)
+
+
+def resolve_task(env: Any, user: dict[str, Any]) -> tuple[Task, gymnasium.Env]:
+    """The task of an agent's ``env`` argument (an id, a Task or an env object) with the
+    user's functions (``reward_fn``, ``terminal_fn``, ``start_state_fn``; None: not given),
+    and the (shaped) env the agent runs on."""
+    given = {k: v for k, v in user.items() if v is not None}
+    if isinstance(env, (str, Task)):
+        task = get_task(env) if isinstance(env, str) else env
+        if given:
+            flags = {"reward_fn": "user_reward", "terminal_fn": "user_terminal"}
+            extra = {flags[k]: True for k in given if k in flags}
+            task = dataclasses.replace(
+                task, **given, **extra, shaped=task.shaped and "reward_fn" not in given
+            )
+        return task, task.make_env()
+    if not isinstance(env, gymnasium.Env):
+        raise ValueError(
+            f"env must be a gymnasium id, a Task or a gymnasium.Env, received {type(env).__name__}"
+        )
+    task = Task.from_env(env, **given)
+    return task, task.wrap(env)
+
+
+def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
+    """``config`` (default: the task's thesis settings) with "auto" choices made for ``task``;
+    a conflict between the config and what the user gave is an error."""
+    if config is None:
+        config = task.config()
+    if not isinstance(config, BPSConfig):
+        raise ValueError(f"config must be a BPSConfig, received {type(config).__name__}")
+    if config.env_id is not None and config.env_id != task.env_id:
+        raise ValueError(
+            f"config is for {config.env_id!r} but the env is {task.env_id!r}: use "
+            f"thesis_config({task.env_id!r}) or config.replace(env_id={task.env_id!r})"
+        )
+    reward = config.reward
+    if reward == "auto":
+        reward = "known" if task.user_reward else "learned"
+    elif reward == "learned" and task.user_reward:
+        raise ValueError(
+            "reward_fn was given but config.reward='learned': drop reward_fn or set reward='known'"
+        )
+    if reward == "known" and task.reward_fn is None:
+        raise ValueError(
+            f"config.reward='known' but no reward function is known for {task.env_id!r}: "
+            f"pass reward_fn=(s, a, s_next) -> r, or use reward='learned'"
+        )
+    term = config.imagined_termination
+    if term is None:
+        term = task.user_terminal
+    elif not term and task.user_terminal:
+        raise ValueError(
+            "terminal_fn was given but config.imagined_termination=False: drop terminal_fn "
+            "or set it True"
+        )
+    if term and task.terminal_fn is None:
+        raise ValueError(
+            f"config.imagined_termination=True but no termination function is known for "
+            f"{task.env_id!r}: pass terminal_fn=(s, a, s_next) -> bool"
+        )
+    inputs = task.reward_inputs if config.reward_inputs == "task" else config.reward_inputs
+    return config.replace(
+        env_id=task.env_id, reward=reward, imagined_termination=term, reward_inputs=inputs
+    )

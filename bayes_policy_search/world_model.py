@@ -1,0 +1,260 @@
+"""The learned models of one task: dynamics and reward regressors (thesis 3.1), their data, the
+reward-prior rule, the beliefs of real episodes and the belief embedding.
+
+Algorithm 2, line 4 (``fit``) and lines 8-11 (``observe``, the BayesUpdate of a real step).
+Dimension names: S state dim, A action dim, B lockstep episodes, K belief embedding size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from bayes_policy_search.belief import BeliefEmbedding, DenseBelief
+from bayes_policy_search.config import BPSConfig, RewardPrior
+from bayes_policy_search.evaluation import Episode
+from bayes_policy_search.models.regressor import BLRRegressor
+from bayes_policy_search.policy import PopulationPolicy
+from bayes_policy_search.rollout import RolloutEngine
+from bayes_policy_search.seeding import Seeds
+
+RewardFn = Callable[[Tensor, Tensor, Tensor], Tensor]
+_DATA_KEYS = ("obs", "act", "rew", "next")
+
+
+class WorldModel:
+    """Dynamics (``[s, a] -> s'``) and, with ``config.reward == "learned"``, reward regressors
+    on all real transitions so far.
+
+    Args:
+        state_dim, action_dim: S and A.
+        config: a resolved config (``reward`` is "learned" or "known", ``reward_inputs`` "sa"
+            or "sas"; the agent resolves "auto" and "task").
+        seeds: the agent's random streams (features and embedding draw from their own).
+        reward_fn: the known reward ``(s, a, s') -> r`` (used when the reward is known).
+        start_state_fn: ``(P, generator) -> (P, S)`` draws of the reset distribution; None:
+            resample the observed initial states.
+        state_low, state_high: the observation box (imagined states are clipped to it).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        config: BPSConfig,
+        seeds: Seeds,
+        *,
+        reward_fn: RewardFn | None = None,
+        terminal_fn: RewardFn | None = None,
+        start_state_fn: Callable[..., Tensor] | None = None,
+        state_low: Tensor | None = None,
+        state_high: Tensor | None = None,
+    ) -> None:
+        c = self.config = config
+        self.state_dim, self.action_dim = S, A = state_dim, action_dim
+        self.seeds = seeds
+        self.reward_fn, self.terminal_fn = reward_fn, terminal_fn
+        self.start_state_fn = start_state_fn
+        self.state_low, self.state_high = state_low, state_high
+        self.dynamics = BLRRegressor(
+            S + A, S, c.features, shared_covariance=c.shared_covariance, delta=c.delta_targets,
+            kernel=c.kernel, noise_std_floor=c.noise_std_floor, max_lengthscale=c.max_lengthscale,
+            max_snr=c.max_snr, seed=seeds.int("dynamics_features"),
+        )  # fmt: skip
+        self.prior_rejected = False  # the hand-set reward prior, until the data reject it
+        self.reward_model: BLRRegressor | None = None
+        if c.reward == "learned":
+            self.reward_model = self._make_reward_model(c.reward_prior)
+        self.embedding: BeliefEmbedding | None = None
+        if c.belief_input:
+            K = c.belief_dim or S
+            include = [True] + [False] * (self.reward_model is not None)
+            gen = seeds.torch("embedding")
+            self.embedding = BeliefEmbedding(self.models(), K, gen, include_mean=include)
+        self.data: dict[str, list[np.ndarray]] = {k: [] for k in _DATA_KEYS}
+        self.fitted = False
+
+    # ------------------------------------------------------------------ models and data
+    def models(self) -> list[BLRRegressor]:
+        return [self.dynamics] + ([self.reward_model] if self.reward_model is not None else [])
+
+    @property
+    def belief_dim(self) -> int:
+        return 0 if self.embedding is None else self.embedding.dim
+
+    def _make_reward_model(self, prior: RewardPrior | None) -> BLRRegressor:
+        """The reward regressor: hand-set hyperparameters (``prior``, raw reward units: no
+        target standardisation) or LML-fitted ones."""
+        c, S, A = self.config, self.state_dim, self.action_dim
+        r_in = S + A + (S if c.reward_inputs == "sas" else 0)
+        if prior is None:
+            extra: dict[str, Any] = {
+                "noise_std_floor": c.noise_std_floor,
+                "max_lengthscale": c.max_lengthscale,
+                "max_snr": c.max_snr,
+            }
+        else:
+            extra = {
+                "lengthscale": prior.lengthscale,
+                "signal_std": prior.signal_std,
+                "noise_std": prior.noise_std,
+                "prior_std": prior.prior_std,
+                "normalize_targets": False,
+            }
+        seed = self.seeds.int("reward_features")
+        return BLRRegressor(r_in, 1, c.reward_features, kernel=c.kernel, seed=seed, **extra)
+
+    def reward_input(self, x: Tensor, s_next: Tensor) -> Tensor:
+        """The learned reward's input: ``[s, a]`` or ``[s, a, s']``."""
+        return x if self.config.reward_inputs == "sa" else torch.cat([x, s_next], -1)
+
+    def add_episode(self, ep: Episode) -> None:
+        for key, arr in zip(
+            _DATA_KEYS, (ep.observations, ep.actions, ep.rewards, ep.next_observations)
+        ):
+            self.data[key].append(np.asarray(arr, dtype=np.float64))
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.data["obs"])
+
+    def dataset(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """All transitions: ``obs (N, S)``, ``act (N, A)``, ``rew (N,)``, ``next (N, S)``."""
+        cat = {k: torch.as_tensor(np.concatenate(v, 0)) for k, v in self.data.items()}
+        return cat["obs"], cat["act"], cat["rew"], cat["next"]
+
+    # ------------------------------------------------------------------ fit (Algorithm 2, 4)
+    def fit(self) -> dict[str, float]:
+        """Fit the dynamics (and reward) models on all data; returns ``model/*`` scalars.
+
+        The reward-prior rule (``config.reward_prior_check``, not in the thesis): with a
+        hand-set ``reward_prior``, once an observed reward lies more than that many predictive
+        sds from the hand-set model fitted on all data, the data have rejected the prior, and
+        from then on the reward hyperparameters are fitted by LML."""
+        c = self.config
+        obs, act, rew, nxt = self.dataset()
+        x = torch.cat([obs, act], -1)
+        fit = self.dynamics.fit(x, nxt, iterations=c.fit_iterations)
+        out = {"model/dynamics_nll": fit.nll_per_point}
+        if self.reward_model is not None:
+            xr, y = self.reward_input(x, nxt), rew.unsqueeze(-1)
+            hand_set = c.reward_prior is not None and not self.prior_rejected
+            fit = self.reward_model.fit(
+                xr, y, fit_hyperparameters=not hand_set, iterations=c.fit_iterations
+            )
+            if hand_set and c.reward_prior_check is not None:
+                mean, var = self.reward_model.predict(xr)
+                z = float(((rew - mean[:, 0]).abs() / var[:, 0].sqrt()).max())
+                out["model/reward_prior_max_residual"] = z
+                if z > c.reward_prior_check:
+                    self.prior_rejected = True
+                    self.reward_model = self._make_reward_model(None)
+                    fit = self.reward_model.fit(xr, y, iterations=c.fit_iterations)
+            out["model/reward_nll"] = fit.nll_per_point
+            if c.reward_prior is not None:
+                out["model/reward_prior_rejected"] = float(self.prior_rejected)
+        self.fitted = True
+        return out
+
+    def one_step_error(self, ep: Episode) -> dict[str, float]:
+        """One-step error of the fitted models on ``ep`` (before it is added)."""
+        x = torch.as_tensor(np.concatenate([ep.observations, ep.actions], -1))
+        nxt = torch.as_tensor(ep.next_observations)
+        mean, _ = self.dynamics.predict(x)
+        out = {
+            "model/dynamics_one_step_rmse": float((mean - nxt).pow(2).mean().sqrt()),
+            "model/dynamics_one_step_nll": self.dynamics.negative_log_likelihood(x, nxt),
+        }
+        if self.reward_model is not None:
+            rm, _ = self.reward_model.predict(self.reward_input(x, nxt))
+            r = torch.as_tensor(ep.rewards)
+            out["model/reward_one_step_rmse"] = float((rm[:, 0] - r).pow(2).mean().sqrt())
+        return out
+
+    # ------------------------------------------------------------------ imagined rollouts
+    def rollout_engine(
+        self, policy: PopulationPolicy, horizon: int, device: torch.device
+    ) -> RolloutEngine:
+        """The batched rollout engine (thesis eq. 3.3) on the fitted models."""
+        c = self.config
+        return RolloutEngine(
+            self.dynamics, policy, horizon=horizon, gamma=c.gamma, reward_model=self.reward_model,
+            reward_fn=self.reward_fn if self.reward_model is None else None,
+            reward_inputs=c.reward_inputs, sample_reward=c.sample_reward,
+            track_belief=c.belief_tracking, embedding=self.embedding, state_low=self.state_low,
+            state_high=self.state_high,
+            terminal_fn=self.terminal_fn if c.imagined_termination else None,
+            dtype=torch.float64 if c.rollout_dtype == "float64" else torch.float32, device=device,
+        )  # fmt: skip
+
+    def sample_start_states(self, num: int, generator: torch.Generator) -> Tensor:
+        """``(num, S)`` start states of imagined rollouts: draws of the reset distribution
+        (Algorithm 2, line 2), of which a fraction ``config.visited_starts`` are replaced by
+        states the policy visited in its real episodes (random episodes excluded)."""
+        c = self.config
+        policy_obs = self.data["obs"][c.random_episodes :]
+        n_visited = round(num * c.visited_starts) if policy_obs else 0
+        n_init = num - n_visited
+        parts = []
+        if n_init > 0:
+            if self.start_state_fn is not None:
+                parts.append(self.start_state_fn(n_init, generator).to(torch.float64))
+            else:
+                init = torch.as_tensor(np.stack([o[0] for o in self.data["obs"]]))
+                parts.append(init[torch.randint(len(init), (n_init,), generator=generator)])
+        if n_visited > 0:
+            visited = torch.as_tensor(np.concatenate(policy_obs, 0))
+            parts.append(visited[torch.randint(len(visited), (n_visited,), generator=generator)])
+        return torch.cat(parts, 0)
+
+    # ------------------------------------------------------------------ real-episode beliefs
+    def initial_beliefs(self, batch: int | None = None) -> list[DenseBelief]:
+        """The fitted posteriors, one belief per model (``batch`` lockstep episodes)."""
+        return [DenseBelief(m, batch=batch) for m in self.models()]
+
+    @torch.no_grad()
+    def observe(self, beliefs: list[DenseBelief], s: Tensor, a: Tensor, s_next: Tensor) -> None:
+        """BayesUpdate of real-episode beliefs with transitions ``(B, S), (B, A), (B, S)``
+        (Algorithm 2, lines 8-11). The dynamics belief takes ``(x, s')``; the reward belief,
+        whose reward the SB3 ``predict`` interface never sees, updates its covariance at the
+        input (:meth:`DenseBelief.observe_input`), which is all of it the embedding uses."""
+        x = torch.cat([s, a], -1)
+        dyn = beliefs[0]
+        t = self.dynamics.targets(x, s_next)
+        dyn.observe_raw(x if dyn.batched else x[0], t if dyn.batched else t[0])
+        if len(beliefs) > 1:
+            xr = self.reward_input(x, s_next)
+            beliefs[1].observe_input(xr if beliefs[1].batched else xr[0])
+
+    def embed(self, beliefs: list[DenseBelief]) -> Tensor:
+        """``(B, K)`` embeddings of real-episode beliefs."""
+        assert self.embedding is not None
+        with torch.no_grad():
+            return self.embedding(beliefs).to(torch.float64)
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "dynamics": self.dynamics.state_dict(),
+            "reward_model": None if self.reward_model is None else self.reward_model.state_dict(),
+            "prior_rejected": self.prior_rejected,
+            "embedding": None if self.embedding is None else self.embedding.state_dict(),
+            "data": {k: [torch.as_tensor(a) for a in v] for k, v in self.data.items()},
+            "fitted": self.fitted,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.dynamics.load_state_dict(state["dynamics"])
+        if self.reward_model is not None:
+            self.prior_rejected = bool(state["prior_rejected"])
+            if self.prior_rejected:
+                self.reward_model = self._make_reward_model(None)
+            self.reward_model.load_state_dict(state["reward_model"])
+        if self.embedding is not None:
+            self.embedding.load_state_dict(state["embedding"])
+        self.data = {k: [t.numpy() for t in state["data"][k]] for k in _DATA_KEYS}
+        self.fitted = bool(state["fitted"])

@@ -1,0 +1,206 @@
+"""The user surface: tasks, configs, user functions and policies get exactly what was asked."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from agents import BayesPolicySearchAgent
+from bayes_policy_search import BPSConfig, ModulePolicy, Task, thesis_config
+from bayes_policy_search.seeding import STREAMS, Seeds
+from tests.test_agent import PointMass, tiny
+
+
+def _point_reward(s, a, s_next):
+    return -(s[..., 0] ** 2)
+
+
+def test_reward_fn_means_the_reward_is_known_and_is_used():
+    calls = []
+
+    def reward(s, a, s_next):
+        calls.append(s.shape)
+        return _point_reward(s, a, s_next)
+
+    agent = BayesPolicySearchAgent(PointMass(), tiny("PointMass"), reward_fn=reward)
+    assert agent.config.reward == "known" and agent.world.reward_model is None
+    agent.learn()
+    assert calls  # the rollouts called the user's function
+    with pytest.raises(ValueError, match="reward_fn was given"):
+        BayesPolicySearchAgent(PointMass(), tiny("PointMass", reward="learned"), reward_fn=reward)
+    # without one the reward is learned, and a thesis task keeps learning its reward
+    assert BayesPolicySearchAgent(PointMass(), tiny("PointMass")).config.reward == "learned"
+    assert BayesPolicySearchAgent("Pendulum-v1", tiny()).config.reward == "learned"
+
+
+def test_terminal_fn_ends_imagined_rollouts_unless_the_config_says_no():
+    def done(s, a, s_next):
+        return s_next[..., 0].abs() > 5.0
+
+    agent = BayesPolicySearchAgent(PointMass(), tiny("PointMass"), terminal_fn=done)
+    assert agent.config.imagined_termination is True
+    engine = agent.world.rollout_engine(agent.policy, 3, agent.device)
+    assert engine.terminal_fn is done
+    with pytest.raises(ValueError, match="terminal_fn was given"):
+        BayesPolicySearchAgent(
+            PointMass(), tiny("PointMass", imagined_termination=False), terminal_fn=done
+        )
+    with pytest.raises(ValueError, match="no termination function is known"):
+        BayesPolicySearchAgent(PointMass(), tiny("PointMass", imagined_termination=True))
+    # MountainCar knows its goal but keeps the thesis's endless rollouts by default
+    mc = BayesPolicySearchAgent("MountainCarContinuous-v0", tiny("MountainCarContinuous-v0"))
+    assert mc.config.imagined_termination is False
+
+
+def test_a_config_for_another_env_is_refused():
+    with pytest.raises(ValueError, match="config is for 'Pendulum-v1' but the env is"):
+        BayesPolicySearchAgent("MountainCarContinuous-v0", thesis_config("Pendulum-v1"))
+    # a config without an env id fits any env, and is resolved to it
+    agent = BayesPolicySearchAgent("Pendulum-v1", BPSConfig(episodes=2, eval_episodes=0))
+    assert agent.config.env_id == "Pendulum-v1" and agent.config.reward_inputs == "sa"
+
+
+def test_task_object_with_user_functions():
+    task = Task.from_env(PointMass(), reward_fn=_point_reward)
+    assert task.user_reward and task.env_factory is None and not task.can_make_env
+    # a Task with a factory is an env the agent can rebuild (lockstep evaluation envs)
+    task = Task("PointMass", reward_fn=_point_reward, user_reward=True, env_factory=PointMass)
+    agent = BayesPolicySearchAgent(task, tiny("PointMass", eval_episodes=3))
+    assert agent.config.reward == "known" and isinstance(agent.env, PointMass)
+    agent.learn(1)
+    assert len(agent._eval_envs) == 3 and agent.env not in agent._eval_envs
+
+
+def test_random_streams_never_coincide():
+    draws = {}
+    for seed in (0, 1, 7, 8):
+        seeds = Seeds(seed)
+        for name in STREAMS:
+            g = seeds.torch(name)
+            draws[(seed, name)] = tuple(torch.randn(8, generator=g, dtype=torch.float64).tolist())
+        draws[(seed, "numpy")] = tuple(seeds.numpy("random_actions").randn(8).tolist())
+        draws[(seed, "episodes")] = tuple(float(seeds.episode_seed(i)) for i in range(8))
+    values = list(draws.values())
+    assert len(set(values)) == len(values)  # no two streams, of one seed or of s and s+1
+    flat = [v for row in values for v in row]
+    assert len(set(flat)) == len(flat)  # not even shifted copies of each other
+    with pytest.raises(ValueError, match="seed"):
+        Seeds(-1)
+    with pytest.raises(ValueError, match="seed"):
+        Seeds(1.5)
+
+
+def test_policy_weights_and_random_features_come_from_different_streams():
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny())
+    theta = agent.policy.get_flat()
+    freqs = agent.world.dynamics.features.omega.reshape(-1)
+    n = min(len(theta), len(freqs))
+    assert not torch.isclose(theta[:n], freqs[:n].to(theta.dtype)).any()
+
+
+def test_embedding_projection_is_saved_not_redrawn(tmp_path):
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0)).learn()
+    emb = agent.world.embedding
+    with torch.no_grad():
+        emb.mean_proj0.mul_(3.0)  # no redraw from the seed can reproduce this
+    agent.save(tmp_path / "a.pt")
+    loaded = BayesPolicySearchAgent.load(tmp_path / "a.pt")
+    for name, buf in emb.named_buffers():
+        assert torch.equal(buf, dict(loaded.world.embedding.named_buffers())[name]), name
+
+
+def test_predict_carries_the_belief_and_episode_start_resets_it():
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0)).learn()
+    obs = np.array([[0.9, 0.1, 0.3], [0.1, 0.9, -0.2]])
+    a0, state = agent.predict(obs)
+    e0 = agent.world.embed(state.beliefs).clone()
+    _, state = agent.predict(obs + 0.05, state)  # continues: one update per row
+    e1 = agent.world.embed(state.beliefs).clone()
+    assert not torch.allclose(e0, e1)
+    _, state = agent.predict(obs, state, episode_start=np.array([True, False]))
+    e2 = agent.world.embed(state.beliefs)
+    torch.testing.assert_close(e2[0], e0[0])  # row 0 started afresh
+    assert not torch.allclose(e2[1], e1[1])  # row 1 took another update
+    fresh, _ = agent.predict(obs)
+    np.testing.assert_array_equal(fresh, a0)  # state=None: a fresh belief, no leftovers
+    with pytest.raises(ValueError, match="state must be"):
+        agent.predict(obs[:1], state)
+
+
+class ReLUPolicy(nn.Module):
+    """A policy written the ordinary way: two hidden ReLU layers on the state and belief."""
+
+    def __init__(self, state_dim: int, belief_dim: int, action_dim: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(state_dim + belief_dim, 16),
+            nn.ReLU(),
+            nn.Linear(16, 16),
+            nn.ReLU(),
+            nn.Linear(16, action_dim),
+        )
+
+    def forward(self, s, e=None):
+        x = s if e is None else torch.cat([s, e], -1)
+        return torch.tanh(self.net(x))
+
+
+def test_module_policy_population_forward_equals_per_candidate_forward():
+    torch.manual_seed(0)
+    pol = ModulePolicy(ReLUPolicy(2, 3, 1).double(), 2, 1, 3, -1.0, 1.0)
+    thetas = torch.randn(5, pol.num_params, dtype=torch.float64)
+    s = torch.randn(5, 4, 2, dtype=torch.float64)
+    e = torch.rand(5, 4, 3, dtype=torch.float64)
+    batched = pol.population_forward(thetas, s, e)
+    for c in range(5):
+        pol.set_flat(thetas[c])
+        torch.testing.assert_close(batched[c], pol(s[c], e[c]), rtol=1e-12, atol=1e-12)
+    assert torch.equal(pol.get_flat(), thetas[4])
+
+
+def test_module_policy_errors():
+    class StateOnly(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(2, 1)
+
+        def forward(self, s):
+            return self.lin(s)
+
+    with pytest.raises(ValueError, match="belief embedding"):
+        ModulePolicy(StateOnly(), 2, 1, 3, -1.0, 1.0)
+    pol = ModulePolicy(StateOnly(), 2, 1, 0, -1.0, 1.0)  # belief input off: fine
+    assert pol(torch.full((1, 2), 1e9)).abs().max() <= 1.0  # clipped to the action box
+    with pytest.raises(ValueError, match="nn\\.Module"):
+        BayesPolicySearchAgent(PointMass(), tiny("PointMass"), policy=object())
+
+
+def test_user_module_policy_learns_a_custom_task():
+    """A two-hidden-layer ReLU module learns PointMass (own env, own reward) in 3 episodes."""
+    torch.manual_seed(0)
+    config = tiny(
+        "PointMass", episodes=3, horizon=20, particles=8, features=30, max_episode_steps=None,
+        eval_episodes=4, cmaes={"popsize": 12, "generations": 15}, fit_iterations=30,
+    )  # fmt: skip
+    agent = BayesPolicySearchAgent(
+        PointMass(), config, seed=0, reward_fn=_point_reward, policy=ReLUPolicy(2, 2, 1).double()
+    ).learn()
+    assert isinstance(agent.policy, ModulePolicy)
+    evals = [h["eval/mean_return"] for h in agent.history]
+
+    class Zero:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros(1, np.float32), None
+
+    from bayes_policy_search.evaluation import evaluate
+
+    do_nothing = evaluate(Zero(), PointMass(), episodes=4).mean
+    assert evals[-1] > do_nothing + 1.0, (evals, do_nothing)
+
+
+def test_gymnasium_make_kwargs_task_runs():
+    task = Task.from_env(gymnasium.make("Pendulum-v1", g=12.0))
+    assert task.make_kwargs["g"] == 12.0 and task.make_env().unwrapped.g == 12.0
