@@ -1,0 +1,981 @@
+"""Named experiments: a spec file, one training run per seed, result rows that can be rerun.
+
+An experiment is a small TOML file ``experiments/NAME.toml`` (the file's stem is its name)::
+
+    description = "Thesis defaults on Pendulum."
+    agent = "bps"                 # "bps" or "ddpg"
+    env = "Pendulum-v1"           # gymnasium id
+    seeds = [0, 1, 2]
+    episodes = 10                 # real episodes per seed, the random ones included
+    threshold = -200.0            # optional: target evaluation mean return
+    reach_by = 3                  # optional: the target must be reached by this episode
+    stays_through = 10            # optional: ... and held through this one
+
+    [overrides]                   # optional: changes to the env's default config
+    restarts = 0
+    [overrides.cmaes]             # nested config dataclasses are nested tables
+    generations = 30
+
+The resolved config is the env's default (``thesis_config(env)`` for "bps", the
+rl-baselines3-zoo ``ZOO_CONFIGS[env]`` for "ddpg") with the overrides merged in key by key;
+an optional field is set to None by the string ``"none"`` (TOML has no null).
+
+:func:`run_seed` trains one agent and returns its result row; :func:`run_experiment` runs the
+missing seeds of a spec (a local process pool or Ray) and appends their rows to
+``RESULTS/NAME.jsonl``, one JSON object per line (schema in :func:`run_seed`). A row is reused
+only for the same commit and the same resolved config; rows of another commit or config make
+:func:`run_experiment` refuse, or with ``rerun=True`` are moved aside into
+``RESULTS/NAME.COMMIT.jsonl`` (COMMIT the first 12 hex digits of theirs) and never deleted.
+
+:func:`reach_stays` is the one definition of the learning target ("reach" and "stays").
+
+The library never changes the caller's global state: thread counts are set only inside the
+worker processes this module starts (:func:`run_experiment`), never by :func:`run_seed`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import math
+import multiprocessing
+import os
+import platform
+import re
+import subprocess
+import time
+import types
+import typing
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ROW_SCHEMA",
+    "ExperimentMismatchError",
+    "ExperimentSpec",
+    "SeedSummary",
+    "episode_evals",
+    "experiment_status",
+    "git_state",
+    "list_specs",
+    "load_spec",
+    "reach_stays",
+    "read_rows",
+    "resolve_config",
+    "run_experiment",
+    "run_seed",
+    "seed_summary",
+    "spec_of_row",
+]
+
+ROW_SCHEMA = 1
+"""Version of the row layout written by :func:`run_seed` (the ``schema`` field of a row)."""
+
+AGENTS = ("bps", "ddpg")
+NONE_STRING = "none"
+"""In ``[overrides]``, this string sets an optional (``X | None``) config field to None."""
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+"""The checkout this module belongs to: where ``git`` is asked for the commit."""
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+_SPEC_KEYS = (
+    "name",
+    "description",
+    "agent",
+    "env",
+    "seeds",
+    "episodes",
+    "threshold",
+    "reach_by",
+    "stays_through",
+    "overrides",
+)
+# history keys copied into a row's per-episode records (where present), besides cmaes/*
+_EPISODE_KEYS = (
+    "episode",
+    "return",
+    "steps",
+    "eval/mean_return",
+    "eval/std_return",
+    "rollout/imagined_return_H",
+    "rollout/real_return_H",
+)
+_VERSION_DISTS = {
+    "torch": "torch",
+    "numpy": "numpy",
+    "cma": "cma",
+    "gymnasium": "gymnasium",
+    "stable_baselines3": "stable-baselines3",
+    "bayes_policy_search": "bayes-policy-search",
+}
+
+
+_TYPE_NAMES = {
+    bool: "a boolean (true or false)",
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+    list: "a list",
+    tuple: "a list",
+    dict: "a table",
+}
+
+
+class ExperimentMismatchError(ValueError):
+    """Stored rows of an experiment come from another commit or another resolved config."""
+
+
+# ---------------------------------------------------------------------------------- the spec
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """One named experiment, as read from ``experiments/NAME.toml``."""
+
+    name: str
+    """the file's stem; letters, digits, ``_`` and ``-`` only (rows go to ``NAME.jsonl``)"""
+    agent: str
+    """"bps" (:class:`agents.bps.BayesPolicySearchAgent`) or "ddpg" (:class:`agents.ddpg.
+    DDPGAgent`)"""
+    env: str
+    """gymnasium id"""
+    seeds: tuple[int, ...]
+    """agent seeds, one training run each"""
+    episodes: int
+    """real episodes per run (for "bps" the random ones included)"""
+    description: str = ""
+    threshold: float | None = None
+    """target evaluation mean return (None: no target)"""
+    reach_by: int | None = None
+    """the target must be reached at or before this episode (None: ``episodes``)"""
+    stays_through: int | None = None
+    """and held through this episode (None: ``episodes``)"""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """changes to the env's default config; nested dicts for nested config dataclasses"""
+
+    def __post_init__(self) -> None:
+        where = f"experiment {self.name!r}"
+        if not _NAME_RE.match(self.name):
+            raise ValueError(
+                f"{where}: the name may hold only letters, digits, '_' and '-'; rename the file"
+            )
+        if self.agent not in AGENTS:
+            raise ValueError(f"{where}: agent must be one of {AGENTS}, received {self.agent!r}")
+        if not isinstance(self.env, str) or not self.env:
+            raise ValueError(f"{where}: env must be a gymnasium id string, received {self.env!r}")
+        if not self.seeds or not all(_is_int(s) and s >= 0 for s in self.seeds):
+            raise ValueError(
+                f"{where}: seeds must be a non-empty list of integers >= 0, "
+                f"received {list(self.seeds)!r}"
+            )
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"{where}: seeds {list(self.seeds)} repeat a seed; list each once")
+        if not _is_int(self.episodes) or self.episodes < 1:
+            raise ValueError(
+                f"{where}: episodes must be an integer >= 1, received {self.episodes!r}"
+            )
+        if self.threshold is not None and not (
+            _is_number(self.threshold) and math.isfinite(self.threshold)
+        ):
+            raise ValueError(
+                f"{where}: threshold must be a finite number, received {self.threshold!r}"
+            )
+        for key in ("reach_by", "stays_through"):
+            value = getattr(self, key)
+            if value is None:
+                continue
+            if self.threshold is None:
+                raise ValueError(f"{where}: {key} needs a threshold; add threshold = ...")
+            if not _is_int(value) or not 1 <= value <= self.episodes:
+                raise ValueError(
+                    f"{where}: {key} must be an integer in [1, episodes={self.episodes}], "
+                    f"received {value!r}"
+                )
+        if self.reach_by is not None and self.stays_through is not None:
+            if self.reach_by > self.stays_through:
+                raise ValueError(
+                    f"{where}: reach_by ({self.reach_by}) cannot exceed stays_through "
+                    f"({self.stays_through})"
+                )
+        if not isinstance(self.overrides, dict):
+            raise ValueError(f"{where}: [overrides] must be a table, received {self.overrides!r}")
+        for key in ("episodes", "env_id", "env"):
+            if key in self.overrides:
+                raise ValueError(
+                    f"{where}: set {key.replace('_id', '')} at the top level of the file, not "
+                    f"in [overrides]"
+                )
+
+    @property
+    def criteria(self) -> tuple[float | None, int, int]:
+        """``(threshold, reach_by, stays_through)`` with the None defaults filled in."""
+        return (
+            self.threshold,
+            self.reach_by if self.reach_by is not None else self.episodes,
+            self.stays_through if self.stays_through is not None else self.episodes,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The spec as plain JSON types (seeds as a list)."""
+        d = dataclasses.asdict(self)
+        d["seeds"] = list(self.seeds)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], *, name: str, source: str = "") -> ExperimentSpec:
+        """Build a spec from the parsed TOML table ``d``; ``name`` is the file's stem.
+
+        Raises:
+            ValueError: one line naming ``source`` and the offending key.
+        """
+        where = source or f"experiment {name!r}"
+        unknown = [k for k in d if k not in _SPEC_KEYS]
+        if unknown:
+            raise ValueError(
+                f"{where}: unknown key {unknown[0]!r}; known keys: {', '.join(_SPEC_KEYS)}"
+            )
+        for key in ("agent", "env", "seeds", "episodes"):
+            if key not in d:
+                raise ValueError(f"{where}: missing key {key!r}")
+        if "name" in d and d["name"] != name:
+            raise ValueError(
+                f"{where}: name = {d['name']!r} differs from the file name {name!r}; drop the "
+                f"key or rename the file"
+            )
+        types_ = {
+            "description": (str,),
+            "agent": (str,),
+            "env": (str,),
+            "seeds": (list,),
+            "episodes": (int,),
+            "threshold": (int, float),
+            "reach_by": (int,),
+            "stays_through": (int,),
+            "overrides": (dict,),
+        }
+        for key, allowed in types_.items():
+            value = d.get(key)
+            if value is not None and (not isinstance(value, allowed) or isinstance(value, bool)):
+                names = "a number" if float in allowed else _TYPE_NAMES[allowed[0]]
+                raise ValueError(f"{where}: {key} must be {names}, received {value!r}")
+        try:
+            return cls(
+                name=name,
+                description=str(d.get("description", "")).strip(),
+                agent=d["agent"],
+                env=d["env"],
+                seeds=tuple(d["seeds"]),
+                episodes=d["episodes"],
+                threshold=None if d.get("threshold") is None else float(d["threshold"]),
+                reach_by=d.get("reach_by"),
+                stays_through=d.get("stays_through"),
+                overrides=dict(d.get("overrides") or {}),
+            )
+        except ValueError as e:
+            raise ValueError(f"{where}: {str(e).split(': ', 1)[-1]}") from None
+
+
+def load_spec(path: str | os.PathLike) -> ExperimentSpec:
+    """Read one experiment file (TOML); its name is the file's stem.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not valid TOML, or an unknown key, a missing key or a bad value (one line).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no experiment file {path}; `scripts/experiment.py list` shows the experiments"
+        )
+    toml = _tomllib()
+    try:
+        data = toml.loads(path.read_text())
+    except toml.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML ({e})") from None
+    return ExperimentSpec.from_dict(data, name=path.stem, source=str(path))
+
+
+def _tomllib() -> types.ModuleType:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10: the same parser as the tomli package
+        try:
+            import tomli as tomllib
+        except ModuleNotFoundError:
+            raise ImportError(
+                "reading experiment files on Python 3.10 needs tomli: pip install tomli "
+                "(Python >= 3.11 has tomllib)"
+            ) from None
+    return tomllib
+
+
+def list_specs(experiments_dir: str | os.PathLike) -> list[ExperimentSpec]:
+    """All ``*.toml`` experiments in ``experiments_dir``, sorted by name."""
+    return [load_spec(p) for p in sorted(Path(experiments_dir).glob("*.toml"))]
+
+
+# ------------------------------------------------------------------------ resolved configs
+def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
+    """The agent config of ``spec`` and its fully resolved dict (plain JSON types).
+
+    "bps": ``thesis_config(spec.env)`` with the overrides merged into its ``to_dict()`` and
+    ``episodes = spec.episodes``, built by ``BPSConfig.from_dict``. "ddpg": the zoo settings
+    for the env (``DDPGConfig()`` for other ids) with the overrides.
+
+    Raises:
+        ValueError: one line naming an unknown override key or a value of the wrong type.
+    """
+    where = f"experiment {spec.name!r}"
+    if spec.agent == "bps":
+        try:
+            from bayes_policy_search import thesis_config
+        except ImportError:
+            from bayes_policy_search.config import thesis_config
+        base = thesis_config(spec.env)
+        cls: Any = type(base)  # BPSConfig
+        merged = _merge(base.to_dict(), spec.overrides, cls, where)
+        merged["episodes"] = spec.episodes
+        try:
+            config = cls.from_dict(merged)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {_one_line(e)}") from None
+        resolved = config.to_dict()
+    else:
+        from agents.ddpg import ZOO_CONFIGS, DDPGConfig
+
+        base = ZOO_CONFIGS.get(spec.env, DDPGConfig())
+        merged = _merge(dataclasses.asdict(base), spec.overrides, DDPGConfig, where)
+        try:
+            config = DDPGConfig(**merged)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {_one_line(e)}") from None
+        resolved = dataclasses.asdict(config)
+    return config, _canonical(resolved)
+
+
+def _merge(
+    base: dict[str, Any],
+    overrides: Mapping[str, Any],
+    cls: type | None,
+    where: str,
+    prefix: str = "",
+) -> dict[str, Any]:
+    """``base`` with ``overrides`` merged in key by key, checked against ``cls``'s field types
+    (or, without type hints, against the base value's type)."""
+    hints = _field_hints(cls) if cls is not None else {}
+    out = dict(base)
+    for key, value in overrides.items():
+        path = f"{prefix}{key}"
+        if key not in base:
+            owner = cls.__name__ if cls is not None else "this table"
+            close = difflib.get_close_matches(key, list(base), n=1)
+            hint = f"did you mean {prefix}{close[0]!r}?" if close else f"see the fields of {owner}"
+            raise ValueError(f"{where}: unknown config key {path!r} in [overrides]; {hint}")
+        out[key] = _coerce(value, hints.get(key), base[key], where, path)
+    return out
+
+
+def _coerce(value: Any, hint: Any, current: Any, where: str, path: str) -> Any:
+    """``value`` converted to the field type ``hint`` (tuples from lists, floats from ints,
+    nested dataclasses merged key-wise); ValueError naming ``path`` if it does not fit."""
+    if hint is None:  # no annotation known: judge by the current value
+        hint = Any if current is None else _type_of(current)
+    arms = _union_arms(hint)
+    if value == NONE_STRING and type(None) in arms and str not in arms:
+        return None
+    for arm in arms:
+        if arm is type(None):
+            continue
+        ok, converted = _fits(value, arm, current, where, path)
+        if ok:
+            return converted
+    raise ValueError(f"{where}: config key {path!r} must be {_describe(hint)}, received {value!r}")
+
+
+def _fits(value: Any, arm: Any, current: Any, where: str, path: str) -> tuple[bool, Any]:
+    origin = typing.get_origin(arm)
+    if arm is Any:
+        return True, value
+    if arm is bool:
+        return isinstance(value, bool), value
+    if arm is int:
+        return _is_int(value), value
+    if arm is float:
+        return _is_number(value), float(value) if _is_number(value) else value
+    if arm is str:
+        return isinstance(value, str), value
+    if dataclasses.is_dataclass(arm) and isinstance(arm, type):
+        if not isinstance(value, dict):
+            return False, value
+        if isinstance(current, dict):
+            base = current
+        else:
+            try:
+                base = dataclasses.asdict(arm())
+            except TypeError:  # required fields: only the given keys can be checked
+                base = {f.name: None for f in dataclasses.fields(arm)}
+        return True, _merge(base, value, arm, where, prefix=f"{path}.")
+    if arm is dict or origin is dict:
+        if not isinstance(value, dict):
+            return False, value
+        return True, {**(current if isinstance(current, dict) else {}), **value}
+    if arm in (tuple, list) or origin in (tuple, list):
+        if not isinstance(value, list):
+            return False, value
+        args = typing.get_args(arm)
+        item = args[0] if args and (len(args) == 1 or args[-1] is Ellipsis) else Any
+        items = []
+        for i, v in enumerate(value):
+            ok, conv = _fits(v, item, None, where, f"{path}[{i}]")
+            if not ok:
+                return False, value
+            items.append(conv)
+        return True, tuple(items) if (arm is tuple or origin is tuple) else items
+    if origin is typing.Literal:
+        return value in typing.get_args(arm), value
+    return True, value  # an annotation this checker does not know: the config checks it
+
+
+def _field_hints(cls: type) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(cls)
+    except Exception:  # unresolvable annotations: fall back to the base values' types
+        return {}
+
+
+def _union_arms(hint: Any) -> tuple[Any, ...]:
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return typing.get_args(hint)
+    return (hint,)
+
+
+def _type_of(value: Any) -> Any:
+    if isinstance(value, bool):
+        return bool
+    if isinstance(value, (int, float, str)):
+        return float if isinstance(value, float) else type(value)
+    if isinstance(value, dict):
+        return dict
+    if isinstance(value, (list, tuple)):
+        return type(value)
+    return Any
+
+
+def _describe(hint: Any) -> str:
+    arms = _union_arms(hint)
+    names = []
+    for a in arms:
+        if a is type(None):
+            names.append(f'"{NONE_STRING}" (None)')
+        elif isinstance(a, type) and dataclasses.is_dataclass(a):
+            names.append(f"a table ({a.__name__})")
+        elif isinstance(a, type):
+            names.append(_TYPE_NAMES.get(a, f"a {a.__name__}"))
+        else:
+            text = str(a).replace("typing.", "")
+            names.append("a list" if text.startswith(("tuple", "list")) else text)
+    return " or ".join(names)
+
+
+# ---------------------------------------------------------------------------------- one seed
+def git_state(root: str | os.PathLike | None = None) -> tuple[str, bool]:
+    """``(commit, dirty)`` of the checkout at ``root`` (default :data:`REPO_ROOT`).
+
+    ``commit`` is ``git rev-parse HEAD`` ("unknown" outside a git checkout or without git);
+    ``dirty`` is True when ``git status --porcelain`` lists any path outside ``results/``
+    (untracked files included), and True when the state cannot be read.
+    """
+    root = Path(root) if root is not None else REPO_ROOT
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "--no-optional-locks", "status", "--porcelain", "--untracked-files=all"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown", True
+    paths = []
+    for line in status.splitlines():
+        entry = line[3:]
+        paths += [p.strip().strip('"') for p in entry.split(" -> ")]
+    dirty = any(p and not p.startswith("results/") for p in paths)
+    return commit, dirty
+
+
+def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
+    """Train one agent of ``spec`` with ``seed`` and return its result row.
+
+    Runs with whatever torch thread count the calling process has (the workers of
+    :func:`run_experiment` set one). The row (:data:`ROW_SCHEMA` 1), plain JSON types:
+
+    - ``schema`` (int), ``experiment`` (name), ``agent``, ``env``, ``seed``, ``episodes``
+    - ``commit`` (``git rev-parse HEAD``), ``dirty`` (bool, see :func:`git_state`)
+    - ``config``: the fully resolved agent config (:func:`resolve_config`);
+      ``config_sha``: the first 12 hex digits of the sha256 of agent, env, episodes and config
+    - ``spec``: the experiment spec as run (:meth:`ExperimentSpec.to_dict`)
+    - ``versions``: python, torch, numpy, cma, gymnasium, stable_baselines3,
+      bayes_policy_search (None where not installed); ``torch_threads`` (int)
+    - ``started`` (UTC, ISO 8601), ``wall_s``: seconds to build and train the agent
+    - ``history``: one record per real episode, in order, with the keys of ``agent.history``
+      among ``episode`` (1-based), ``return``, ``steps``, ``eval/mean_return``,
+      ``eval/std_return``, ``rollout/imagined_return_H``, ``rollout/real_return_H`` and every
+      numeric ``cmaes/*``, where present (DDPG: ``eval/*`` only at evaluation points);
+      non-finite numbers are stored as null
+    """
+    import torch
+
+    config, resolved = resolve_config(spec)
+    commit, dirty = git_state()
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    t0 = time.perf_counter()
+    if spec.agent == "bps":
+        from agents.bps import BayesPolicySearchAgent
+
+        agent: Any = BayesPolicySearchAgent(spec.env, config, seed=seed)
+        agent.learn()
+    else:
+        from agents.ddpg import DDPGAgent
+
+        agent = DDPGAgent(spec.env, config, seed=seed)
+        agent.learn(episodes=spec.episodes)
+    wall = time.perf_counter() - t0
+    return {
+        "schema": ROW_SCHEMA,
+        "experiment": spec.name,
+        "agent": spec.agent,
+        "env": spec.env,
+        "seed": int(seed),
+        "episodes": spec.episodes,
+        "commit": commit,
+        "dirty": dirty,
+        "config": resolved,
+        "config_sha": config_sha(spec.agent, spec.env, spec.episodes, resolved),
+        "spec": spec.to_dict(),
+        "versions": _versions(),
+        "torch_threads": torch.get_num_threads(),
+        "started": started,
+        "wall_s": wall,
+        "history": episode_records(agent.history),
+    }
+
+
+def episode_records(history: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The row's per-episode records from an agent's ``history`` (see :func:`run_seed`)."""
+    records = []
+    for h in history:
+        rec = {k: _json_scalar(h[k]) for k in _EPISODE_KEYS if k in h}
+        for k, v in h.items():
+            if k.startswith("cmaes/") and _is_number(v):
+                rec[k] = _json_scalar(v)
+        records.append(rec)
+    return records
+
+
+def config_sha(agent: str, env: str, episodes: int, config: Mapping[str, Any]) -> str:
+    """12 hex digits identifying what a run computes besides the code: agent, env, episodes
+    and resolved config (sha256 of their canonical JSON)."""
+    blob = json.dumps(
+        {"agent": agent, "env": env, "episodes": episodes, "config": config},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def _versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for key, dist in _VERSION_DISTS.items():
+        try:
+            out[key] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[key] = None
+    return out
+
+
+# ---------------------------------------------------------------------------- the criterion
+def reach_stays(
+    evals: Sequence[float | None] | Mapping[int, float | None],
+    threshold: float,
+    reach_by: int | None = None,
+    stays_through: int | None = None,
+) -> tuple[int | None, bool, bool]:
+    """The learning target of an experiment, for one seed's evaluation curve.
+
+    Episodes are numbered from 1: episode 1 is the first real episode (for BPS the random
+    one, ``random_episodes = 1``), and the evaluation recorded after episode k scores the
+    policy that ran episode k (for BPS optimised on the data of episodes 1..k-1; after episode
+    1, the initial untrained policy). ``evals`` is either a sequence whose element i is the
+    evaluation mean return after episode i + 1, or a mapping episode -> return; None (or a
+    missing episode) means "not evaluated after that episode" and is skipped.
+
+    - ``first``: the first evaluated episode whose return is at or above ``threshold``
+      (``>=``, so exactly the threshold counts), at any episode; None if there is none.
+    - ``reached``: ``first`` exists and ``first <= reach_by`` (None: no limit).
+    - ``stays``: ``reached`` and every evaluation recorded at episodes ``first`` ..
+      ``stays_through`` (None: the last one recorded) is also at or above ``threshold``.
+
+    A NaN return is never at or above the threshold. Only recorded evaluations count: a run
+    must have been evaluated through ``stays_through`` for ``stays`` to mean what it says
+    (the experiment runner checks ``stays_through <= episodes``).
+
+    Returns:
+        ``(first, reached, stays)``.
+
+    Raises:
+        ValueError: a non-finite threshold, episodes < 1, or ``reach_by > stays_through``.
+    """
+    if not (_is_number(threshold) and math.isfinite(threshold)):
+        raise ValueError(f"threshold must be a finite number, received {threshold!r}")
+    for name, value in (("reach_by", reach_by), ("stays_through", stays_through)):
+        if value is not None and (not _is_int(value) or value < 1):
+            raise ValueError(f"{name} must be an integer >= 1 or None, received {value!r}")
+    if reach_by is not None and stays_through is not None and reach_by > stays_through:
+        raise ValueError(f"reach_by ({reach_by}) cannot exceed stays_through ({stays_through})")
+    items = evals.items() if isinstance(evals, Mapping) else enumerate(evals, start=1)
+    curve = []
+    for episode, value in items:
+        if not _is_int(episode) or episode < 1:
+            raise ValueError(f"episodes are numbered from 1, received episode {episode!r}")
+        if value is not None:
+            curve.append((episode, float(value)))
+    curve.sort()
+    first = next((ep for ep, v in curve if v >= threshold), None)
+    reached = first is not None and (reach_by is None or first <= reach_by)
+    if not reached:
+        return first, False, False
+    end = math.inf if stays_through is None else stays_through
+    stays = all(v >= threshold for ep, v in curve if first <= ep <= end)
+    return first, reached, stays
+
+
+def episode_evals(row: Mapping[str, Any]) -> dict[int, float]:
+    """Episode (1-based) -> evaluation mean return of one row, evaluated episodes only."""
+    return {
+        int(rec["episode"]): float(rec["eval/mean_return"])
+        for rec in row["history"]
+        if rec.get("eval/mean_return") is not None
+    }
+
+
+def spec_of_row(row: Mapping[str, Any], name: str) -> ExperimentSpec:
+    """The spec stored in ``row``, named ``name``."""
+    return ExperimentSpec.from_dict(
+        {k: v for k, v in row["spec"].items() if k != "name"}, name=name
+    )
+
+
+@dataclass(frozen=True)
+class SeedSummary:
+    """One row judged by :func:`reach_stays` (None fields: no threshold set)."""
+
+    seed: int
+    first: int | None
+    reached: bool | None
+    stays: bool | None
+    final: float | None
+    """evaluation mean return at the last evaluated episode"""
+    wall_s: float
+
+
+def seed_summary(row: Mapping[str, Any], spec: ExperimentSpec | None = None) -> SeedSummary:
+    """Judge ``row`` by the criteria of ``spec`` (default: the spec stored in the row)."""
+    if spec is None:
+        spec = spec_of_row(row, row["experiment"])
+    evals = episode_evals(row)
+    final = evals[max(evals)] if evals else None
+    threshold, reach_by, stays_through = spec.criteria
+    first: int | None = None
+    reached = stays = None
+    if threshold is not None:
+        first, reached, stays = reach_stays(evals, threshold, reach_by, stays_through)
+    return SeedSummary(int(row["seed"]), first, reached, stays, final, float(row["wall_s"]))
+
+
+# -------------------------------------------------------------------------------- row storage
+def read_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The rows of one ``.jsonl`` file ([] if it does not exist); blank lines are skipped.
+
+    Raises:
+        ValueError: a line that is not a JSON object (one line naming file and line number).
+    """
+    path = Path(path)
+    if not path.exists():
+        return []
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}:{i}: not a JSON line ({e.msg}); fix or remove it") from None
+        if not isinstance(row, dict):
+            raise ValueError(f"{path}:{i}: not a JSON object; fix or remove it")
+        rows.append(row)
+    return rows
+
+
+def _matches(row: Mapping[str, Any], commit: str, sha: str) -> bool:
+    return row.get("commit") == commit and row.get("config_sha") == sha
+
+
+def experiment_status(
+    spec: ExperimentSpec, results_dir: str | os.PathLike, seeds: Sequence[int] | None = None
+) -> list[dict[str, Any]]:
+    """Per seed of ``spec`` (or ``seeds``) plus any extra seeds stored: ``seed``, ``state``
+    ("done": a row of the current commit and config; "stale": only rows of another commit or
+    config; "missing"), ``commit``, ``dirty``, ``config_sha``, ``wall_s`` of its row (None
+    where missing), and ``current`` (whether that row would be reused by a run now)."""
+    _, resolved = resolve_config(spec)
+    commit, _ = git_state()
+    sha = config_sha(spec.agent, spec.env, spec.episodes, resolved)
+    rows = read_rows(Path(results_dir) / f"{spec.name}.jsonl")
+    by_seed: dict[int, list[dict[str, Any]]] = {}
+    for row in rows:
+        by_seed.setdefault(int(row["seed"]), []).append(row)
+    wanted = list(seeds if seeds is not None else spec.seeds)
+    out = []
+    for seed in wanted + sorted(set(by_seed) - set(wanted)):
+        found = by_seed.get(seed, [])
+        current = [r for r in found if _matches(r, commit, sha)]
+        row = (current or found or [None])[0]
+        out.append(
+            {
+                "seed": seed,
+                "state": "done" if current else ("stale" if found else "missing"),
+                "commit": None if row is None else row.get("commit"),
+                "dirty": None if row is None else row.get("dirty"),
+                "config_sha": None if row is None else row.get("config_sha"),
+                "wall_s": None if row is None else row.get("wall_s"),
+                "current": bool(current),
+            }
+        )
+    return out
+
+
+def run_experiment(
+    spec: ExperimentSpec,
+    results_dir: str | os.PathLike,
+    *,
+    seeds: Sequence[int] | None = None,
+    workers: int | None = None,
+    backend: str = "local",
+    rerun: bool = False,
+    on_row: Callable[[dict[str, Any], bool], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run the seeds of ``spec`` that have no current row; append each new row, as it
+    finishes, to ``results_dir/NAME.jsonl``.
+
+    Args:
+        seeds: seeds to run (default ``spec.seeds``).
+        workers: parallel runs; each in its own process with one torch thread (default
+            ``min(2, cpu count)``; at most the cpu count, local backend; Ray: the CPUs given
+            to ``ray.init`` when this call starts Ray).
+        backend: "local" (a spawn-context ``ProcessPoolExecutor``) or "ray" (Ray remote tasks;
+            uses a running Ray if ``ray.is_initialized()``, else starts and later stops one).
+        rerun: move rows of another commit or config aside into
+            ``results_dir/NAME.COMMIT.jsonl`` (appended to, never overwritten) and run anew.
+            Rows of the current commit and config are reused either way.
+        on_row: ``on_row(row, reused)`` for every requested seed, as its row is known.
+
+    Returns:
+        The rows of the requested seeds (reused and new), sorted by seed.
+
+    Raises:
+        ExperimentMismatchError: stored rows of another commit or config and not ``rerun``.
+        ValueError: bad ``workers``/``backend`` or a bad spec override (before any run).
+        RuntimeError: some seeds failed (the rows of the others are stored).
+    """
+    cpus = os.cpu_count() or 1
+    if workers is None:
+        workers = min(2, cpus)
+    if not _is_int(workers) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, received {workers!r}")
+    if backend == "local" and workers > cpus:
+        raise ValueError(f"workers={workers} exceeds the {cpus} CPUs here; use at most {cpus}")
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', received {backend!r}")
+    seeds = list(spec.seeds if seeds is None else seeds)
+    if not all(_is_int(s) and s >= 0 for s in seeds):
+        raise ValueError(f"seeds must be integers >= 0, received {seeds!r}")
+    _, resolved = resolve_config(spec)  # a bad override fails here, before any process starts
+    commit, _ = git_state()
+    sha = config_sha(spec.agent, spec.env, spec.episodes, resolved)
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    path = results_dir / f"{spec.name}.jsonl"
+    rows = read_rows(path)
+    stale = [r for r in rows if not _matches(r, commit, sha)]
+    if stale:
+        old = str(stale[0].get("commit") or "unknown")
+        if not rerun:
+            what = "another config" if old == commit else f"commit {old[:12]}"
+            raise ExperimentMismatchError(
+                f"{path} holds {len(stale)} row(s) of {what} (now {commit[:12]}, config "
+                f"{sha}); rerun with --rerun (rerun=True) to move them to "
+                f"{results_dir / f'{spec.name}.{old[:12]}.jsonl'} and run again"
+            )
+        _move_aside(path, rows, stale, results_dir, spec.name)
+        rows = [r for r in rows if _matches(r, commit, sha)]
+    done: dict[int, dict[str, Any]] = {}
+    for row in rows:
+        done.setdefault(int(row["seed"]), row)
+    out = [done[s] for s in seeds if s in done]
+    if on_row is not None:
+        for row in out:
+            on_row(row, True)
+    todo = [s for s in seeds if s not in done]
+    if not todo:
+        return sorted(out, key=lambda r: r["seed"])
+
+    def store(row: dict[str, Any]) -> None:
+        with path.open("a") as f:
+            f.write(json.dumps(row, sort_keys=True) + "\n")
+        out.append(row)
+        if on_row is not None:
+            on_row(row, False)
+
+    if backend == "local":
+        failures = _run_local(spec, todo, workers, store)
+    else:
+        failures = _run_ray(spec, todo, workers, store)
+    if failures:
+        seed, err = failures[0]
+        raise RuntimeError(
+            f"experiment {spec.name!r}: seeds {[s for s, _ in failures]} failed (rows of the "
+            f"others are in {path}); first, seed {seed}: {_one_line(err)}"
+        ) from err
+    return sorted(out, key=lambda r: r["seed"])
+
+
+def _move_aside(
+    path: Path, rows: list[dict[str, Any]], stale: list[dict[str, Any]], directory: Path, name: str
+) -> None:
+    """Append ``stale`` rows to ``NAME.COMMIT.jsonl`` per commit; rewrite ``path`` without
+    them (atomically: a temporary file, then ``os.replace``)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for row in stale:
+        groups.setdefault(str(row.get("commit") or "unknown")[:12], []).append(row)
+    for commit, group in groups.items():
+        with (directory / f"{name}.{commit}.jsonl").open("a") as f:
+            for row in group:
+                f.write(json.dumps(row, sort_keys=True) + "\n")
+    keep = [r for r in rows if not any(r is s for s in stale)]
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in keep))
+    os.replace(tmp, path)
+
+
+def _init_worker(threads: int = 1) -> None:
+    """Runs in a worker process only (never in the caller's): one torch thread."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _worker_run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
+    _init_worker(1)
+    return run_seed(spec, seed)
+
+
+def _run_local(
+    spec: ExperimentSpec, seeds: list[int], workers: int, store: Callable[[dict[str, Any]], None]
+) -> list[tuple[int, BaseException]]:
+    failures: list[tuple[int, BaseException]] = []
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(seeds)), mp_context=ctx, initializer=_init_worker
+    ) as pool:
+        futures: dict[Future[dict[str, Any]], int] = {
+            pool.submit(run_seed, spec, s): s for s in seeds
+        }
+        for fut in as_completed(futures):
+            try:
+                row = fut.result()
+            except Exception as e:  # the other seeds go on; reported together at the end
+                failures.append((futures[fut], e))
+                continue
+            store(row)
+    return failures
+
+
+def _run_ray(
+    spec: ExperimentSpec, seeds: list[int], workers: int, store: Callable[[dict[str, Any]], None]
+) -> list[tuple[int, BaseException]]:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(
+            "the ray backend needs Ray: pip install 'bayes-policy-search[ray]' (or pip install "
+            "ray), or use the local backend"
+        ) from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=workers, include_dashboard=False, logging_level="ERROR")
+    failures: list[tuple[int, BaseException]] = []
+    try:
+        task = ray.remote(num_cpus=1)(_worker_run_seed)
+        refs = {task.remote(spec, s): s for s in seeds}
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                try:
+                    row = ray.get(ref)
+                except Exception as e:
+                    failures.append((refs[ref], e))
+                    continue
+                store(row)
+    finally:
+        if started:
+            ray.shutdown()
+    return failures
+
+
+# ------------------------------------------------------------------------------------ helpers
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    if isinstance(v, bool):
+        return False
+    if isinstance(v, (int, float)):
+        return True
+    try:  # numpy scalars
+        import numpy as np
+    except ImportError:  # pragma: no cover
+        return False
+    return isinstance(v, (np.integer, np.floating))
+
+
+def _json_scalar(v: Any) -> Any:
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return v
+    if _is_number(v):
+        f = float(v)
+        if not math.isfinite(f):
+            return None
+        return int(v) if _is_int(v) or type(v).__name__.startswith("int") else f
+    return v
+
+
+def _canonical(d: Mapping[str, Any]) -> dict[str, Any]:
+    """``d`` as JSON would give it back (tuples as lists, keys as strings)."""
+    return json.loads(json.dumps(d, sort_keys=True))
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip() or type(e).__name__
+    return text.splitlines()[0] if text else type(e).__name__

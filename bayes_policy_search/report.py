@@ -1,0 +1,383 @@
+"""Tables and figures generated from experiment rows (``results/NAME.jsonl``).
+
+:func:`collect_rows` reads the rows, :func:`markdown_sections` turns them into one markdown
+section per experiment plus a ``summary`` across experiments, :func:`write_figures` draws the
+learning curves, and :func:`render_regions` / :func:`stale_regions` keep marker regions of a
+markdown file in step with the rows::
+
+    <!-- report:pendulum_defaults -->
+    (generated: replaced on every --write, compared on every --check)
+    <!-- /report:pendulum_defaults -->
+
+The target of each experiment (threshold, reach_by, stays_through) and its description come
+from ``experiments/NAME.toml`` where that file exists (so a changed threshold needs no rerun),
+else from the spec stored in the rows. Reach and stays are judged by
+:func:`bayes_policy_search.experiment.reach_stays`, the one definition.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import statistics
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from bayes_policy_search.experiment import (
+    ROW_SCHEMA,
+    ExperimentSpec,
+    SeedSummary,
+    episode_evals,
+    list_specs,
+    read_rows,
+    seed_summary,
+    spec_of_row,
+)
+
+__all__ = [
+    "SUMMARY_KEY",
+    "collect_rows",
+    "experiment_section",
+    "markdown_sections",
+    "render_regions",
+    "stale_regions",
+    "summary_section",
+    "write_figures",
+]
+
+SUMMARY_KEY = "summary"
+"""The marker key of the table across experiments."""
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+_OPEN_RE = re.compile(r"<!-- report:(?P<key>[A-Za-z0-9_-]+) -->")
+_REGION_RE = re.compile(
+    r"<!-- report:(?P<key>[A-Za-z0-9_-]+) -->(?P<body>.*?)<!-- /report:(?P=key) -->", re.S
+)
+
+
+# ------------------------------------------------------------------------------------ rows
+def collect_rows(
+    results_dir: str | os.PathLike,
+) -> tuple[dict[str, list[dict[str, Any]]], list[Path]]:
+    """Rows per experiment from ``results_dir/NAME.jsonl``, each list sorted by seed.
+
+    Files whose stem is not a plain experiment name (the ``NAME.COMMIT.jsonl`` rows moved
+    aside by a rerun) are not read. Files without rows of the current schema (older formats)
+    or that do not parse are returned in the second list, not read.
+    """
+    by_name: dict[str, list[dict[str, Any]]] = {}
+    skipped: list[Path] = []
+    for path in sorted(Path(results_dir).glob("*.jsonl")):
+        if not _NAME_RE.match(path.stem):
+            continue
+        try:
+            rows = [r for r in read_rows(path) if r.get("schema") == ROW_SCHEMA]
+        except ValueError:
+            rows = []
+        if not rows:
+            skipped.append(path)
+            continue
+        by_name[path.stem] = sorted(rows, key=lambda r: int(r["seed"]))
+    return by_name, skipped
+
+
+def _specs(
+    by_name: Mapping[str, Sequence[Mapping[str, Any]]],
+    experiments_dir: str | os.PathLike | None,
+) -> dict[str, ExperimentSpec]:
+    """The spec of each experiment: its TOML file where present, else the rows' last spec."""
+    files: dict[str, ExperimentSpec] = {}
+    if experiments_dir is not None and Path(experiments_dir).is_dir():
+        files = {s.name: s for s in list_specs(experiments_dir)}
+    return {name: files.get(name) or spec_of_row(rows[-1], name) for name, rows in by_name.items()}
+
+
+# ---------------------------------------------------------------------------------- tables
+def markdown_sections(
+    by_name: Mapping[str, Sequence[Mapping[str, Any]]],
+    experiments_dir: str | os.PathLike | None = None,
+) -> dict[str, str]:
+    """Markdown per marker key: one section per experiment (key = its name) and
+    :data:`SUMMARY_KEY`, the table across experiments. No trailing newline."""
+    specs = _specs(by_name, experiments_dir)
+    sections = {name: experiment_section(rows, specs[name]) for name, rows in by_name.items()}
+    sections[SUMMARY_KEY] = summary_section(by_name, specs)
+    return sections
+
+
+def experiment_section(rows: Sequence[Mapping[str, Any]], spec: ExperimentSpec) -> str:
+    """One experiment: a line on what ran, a table seeds x evaluation mean return after each
+    real episode (with first episode at the threshold, reach, stays and wall time per seed,
+    medians in the last line), and the reach / stays counts."""
+    threshold, reach_by, stays_through = spec.criteria
+    summaries = [seed_summary(r, spec) for r in rows]
+    evals = [episode_evals(r) for r in rows]
+    episodes = sorted({e for ev in evals for e in ev})
+    eval_n = sorted({str(r["config"].get("eval_episodes", "?")) for r in rows})
+    lines = [f"**{spec.name}**: {spec.agent}, {spec.env}. {spec.description}".rstrip()]
+    target = ""
+    if threshold is not None:
+        target = (
+            f" Target: evaluation mean return >= {_num(threshold)} by episode {reach_by}, "
+            f"held through episode {stays_through}."
+        )
+    lines.append(
+        f"Seeds {_seed_list([s.seed for s in summaries])}, {spec.episodes} real episodes each "
+        f"(episode 1 is the first; its evaluation scores the untrained policy); evaluation: "
+        f"mean return of {'/'.join(eval_n)} fixed-seed episodes after each episode."
+        f"{target} Rows: {_commits(rows)}."
+    )
+    lines.append("")
+    head = ["seed", *[str(e) for e in episodes]]
+    if threshold is not None:
+        head += [f"first >= {_num(threshold)}", "reach", "stays"]
+    head.append("wall (s)")
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "---:|" * len(head))
+    for s, ev in zip(summaries, evals):
+        cells = [str(s.seed), *[_num(ev.get(e)) for e in episodes]]
+        if threshold is not None:
+            cells += [_num(s.first), _yes(s.reached), _yes(s.stays)]
+        cells.append(f"{s.wall_s:.0f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    med = ["median", *[_num(_median([ev[e] for ev in evals if e in ev])) for e in episodes]]
+    if threshold is not None:
+        med += [_episode(_median([s.first for s in summaries if s.first is not None])), "", ""]
+    med.append(f"{_median([s.wall_s for s in summaries]):.0f}")
+    lines.append("| " + " | ".join(med) + " |")
+    lines.append("")
+    n = len(summaries)
+    wall = f"median wall time {_median([s.wall_s for s in summaries]):.0f} s per seed."
+    if threshold is not None:
+        reached = sum(bool(s.reached) for s in summaries)
+        stays = sum(bool(s.stays) for s in summaries)
+        lines.append(f"Reach {reached} / {n}, stays {stays} / {n}; {wall}")
+    else:
+        lines.append(f"{n} seeds; {wall[0].upper()}{wall[1:]}")
+    return "\n".join(lines)
+
+
+def summary_section(
+    by_name: Mapping[str, Sequence[Mapping[str, Any]]], specs: Mapping[str, ExperimentSpec]
+) -> str:
+    """One line per experiment: target, reach and stays counts, medians of the first episode
+    at the threshold (over the seeds that get there), final evaluation and wall time."""
+    head = [
+        "experiment",
+        "agent",
+        "env",
+        "seeds",
+        "episodes",
+        "target (reach by, stays through)",
+        "reach",
+        "stays",
+        "median first",
+        "median final eval",
+        "median wall (s)",
+        "commit",
+    ]
+    lines = [
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * 3 + "---:|" * 2 + "---|" + "---:|" * 5 + "---|",
+    ]
+    for name in sorted(by_name):
+        rows, spec = by_name[name], specs[name]
+        summaries: list[SeedSummary] = [seed_summary(r, spec) for r in rows]
+        n = len(summaries)
+        threshold, reach_by, stays_through = spec.criteria
+        if threshold is None:
+            target, reach, stays, first = "", "", "", ""
+        else:
+            target = f">= {_num(threshold)} ({reach_by}, {stays_through})"
+            reach = f"{sum(bool(s.reached) for s in summaries)} / {n}"
+            stays = f"{sum(bool(s.stays) for s in summaries)} / {n}"
+            first = _episode(_median([s.first for s in summaries if s.first is not None]))
+        final = _num(_median([s.final for s in summaries if s.final is not None]))
+        wall = f"{_median([s.wall_s for s in summaries]):.0f}"
+        cells = [name, spec.agent, spec.env, str(n), str(spec.episodes), target, reach, stays]
+        cells += [first, final, wall, _commits(rows, short=True)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------- figures
+def write_figures(
+    by_name: Mapping[str, Sequence[Mapping[str, Any]]],
+    out_dir: str | os.PathLike,
+    experiments_dir: str | os.PathLike | None = None,
+) -> list[Path]:
+    """PNG learning curves: ``curve_NAME.png`` per experiment (median and min-max band over
+    seeds of the evaluation mean return vs real episode) and ``compare_ENV.png`` for every env
+    shared by several experiments. Returns the paths written.
+
+    Uses matplotlib's Agg canvas directly (no pyplot, no global backend change).
+    """
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from matplotlib.ticker import MaxNLocator
+    except ImportError:
+        raise ImportError(
+            "figures need matplotlib: pip install 'bayes-policy-search[plot]' (or skip them)"
+        ) from None
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    specs = _specs(by_name, experiments_dir)
+    written: list[Path] = []
+
+    def draw(names: Sequence[str], title: str, path: Path) -> None:
+        fig = Figure(figsize=(6.4, 4.0), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        thresholds = set()
+        for name in names:
+            episodes, med, lo, hi = _band([episode_evals(r) for r in by_name[name]])
+            label = f"{name} ({len(by_name[name])} seeds)"
+            (line,) = ax.plot(episodes, med, marker="o", markersize=3, label=label)
+            ax.fill_between(episodes, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+            if specs[name].threshold is not None:
+                thresholds.add(specs[name].threshold)
+        for t in sorted(thresholds):
+            ax.axhline(t, color="0.4", linestyle="--", linewidth=1, label=f"threshold {t:g}")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel("real episode")
+        ax.set_ylabel("evaluation mean return")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(path)
+        written.append(path)
+
+    for name in sorted(by_name):
+        spec = specs[name]
+        draw(
+            [name],
+            f"{name}: {spec.env} ({spec.agent}); median, min-max",
+            out_dir / f"curve_{name}.png",
+        )
+    envs: dict[str, list[str]] = {}
+    for name in sorted(by_name):
+        envs.setdefault(specs[name].env, []).append(name)
+    for env, names in envs.items():
+        if len(names) > 1:
+            draw(names, f"{env}: median and min-max over seeds", out_dir / f"compare_{env}.png")
+    return written
+
+
+def _band(
+    evals: Sequence[Mapping[int, float]],
+) -> tuple[list[int], list[float], list[float], list[float]]:
+    episodes = sorted({e for ev in evals for e in ev})
+    values = [[ev[e] for ev in evals if e in ev] for e in episodes]
+    return (
+        episodes,
+        [statistics.median(v) for v in values],
+        [min(v) for v in values],
+        [max(v) for v in values],
+    )
+
+
+# --------------------------------------------------------------------------- marker regions
+def _regions(text: str, source: str) -> list[re.Match[str]]:
+    regions = list(_REGION_RE.finditer(text))
+    opened = [m.group("key") for m in _OPEN_RE.finditer(text)]
+    if len(opened) != len(regions):
+        closed = {m.group("key") for m in regions}
+        key = next((k for k in opened if k not in closed), opened[-1])
+        raise ValueError(
+            f"{source}: <!-- report:{key} --> has no matching <!-- /report:{key} -->; add it"
+        )
+    return regions
+
+
+def _body(content: str) -> str:
+    return "\n" + content.rstrip("\n") + "\n"
+
+
+def _content(sections: Mapping[str, str], key: str, source: str) -> str:
+    if key not in sections:
+        known = ", ".join(sorted(sections))
+        raise ValueError(
+            f"{source}: marker report:{key} names no experiment with rows (known: {known})"
+        )
+    return sections[key]
+
+
+def render_regions(text: str, sections: Mapping[str, str], source: str = "markdown") -> str:
+    """``text`` with the inside of every ``<!-- report:KEY -->`` ... ``<!-- /report:KEY -->``
+    region replaced by ``sections[KEY]``; everything outside the markers is kept as is.
+
+    Raises:
+        ValueError: an unclosed marker, or a KEY with no section (one line naming ``source``).
+    """
+    _regions(text, source)
+    for m in _REGION_RE.finditer(text):
+        _content(sections, m.group("key"), source)
+    return _REGION_RE.sub(
+        lambda m: (
+            f"<!-- report:{m.group('key')} -->"
+            f"{_body(sections[m.group('key')])}"
+            f"<!-- /report:{m.group('key')} -->"
+        ),
+        text,
+    )
+
+
+def stale_regions(text: str, sections: Mapping[str, str], source: str = "markdown") -> list[str]:
+    """Keys of the marker regions of ``text`` whose content differs from ``sections``, in
+    order of appearance ([]: all up to date). Raises like :func:`render_regions`."""
+    stale = []
+    for m in _regions(text, source):
+        key = m.group("key")
+        if m.group("body") != _body(_content(sections, key, source)) and key not in stale:
+            stale.append(key)
+    return stale
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _num(v: float | int | None) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, int):
+        return str(v)
+    return f"{v:.1f}"
+
+
+def _episode(v: float | None) -> str:
+    """An episode number or a median of them: 3, 2.5."""
+    return "" if v is None else f"{v:g}"
+
+
+def _yes(v: bool | None) -> str:
+    return "" if v is None else ("yes" if v else "no")
+
+
+def _median(values: Sequence[float]) -> float | None:
+    return statistics.median(values) if values else None
+
+
+def _seed_list(seeds: Sequence[int]) -> str:
+    """``[0, 1, 2, 3, 7]`` -> ``"0-3, 7"``."""
+    parts: list[str] = []
+    seeds = sorted(seeds)
+    i = 0
+    while i < len(seeds):
+        j = i
+        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
+            j += 1
+        parts.append(str(seeds[i]) if i == j else f"{seeds[i]}-{seeds[j]}")
+        i = j + 1
+    return ", ".join(parts)
+
+
+def _commits(rows: Sequence[Mapping[str, Any]], short: bool = False) -> str:
+    """The rows' commits (7 hex digits), with the number of rows from a dirty tree."""
+    commits = ", ".join(sorted({str(r.get("commit", "unknown"))[:7] for r in rows}))
+    dirty = sum(bool(r.get("dirty")) for r in rows)
+    if short:
+        return commits + (f" ({dirty} dirty)" if dirty else "")
+    text = "commit " + commits
+    return text + (f", {dirty} of {len(rows)} from a dirty tree" if dirty else ", clean tree")

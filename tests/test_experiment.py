@@ -1,0 +1,277 @@
+"""The experiment runner (bayes_policy_search.experiment) and the report (…report)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bayes_policy_search.experiment import (
+    ROW_SCHEMA,
+    ExperimentMismatchError,
+    experiment_status,
+    git_state,
+    list_specs,
+    load_spec,
+    reach_stays,
+    read_rows,
+    resolve_config,
+    run_experiment,
+)
+from bayes_policy_search.report import (
+    collect_rows,
+    markdown_sections,
+    render_regions,
+    stale_regions,
+    write_figures,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENTS = ROOT / "experiments"
+
+
+# ------------------------------------------------------------------------ the reach/stays rule
+@pytest.mark.parametrize(
+    ("curve", "reach_by", "stays_through", "expected"),
+    [
+        ([-900, -800, -700], 3, 3, (None, False, False)),  # never reached
+        ([-900, -800, -700, -150], 3, 4, (4, False, False)),  # reached, but late
+        ([-900, -150, -100, -120], 3, 4, (2, True, True)),  # reached and stays
+        ([-900, -150, -250, -100], 3, 4, (2, True, False)),  # dips after reaching
+        ([-900, -150, -100, -250], 3, 3, (2, True, True)),  # the dip is past stays_through
+        ([-900, -200.0, -200.0], 2, 3, (2, True, True)),  # exactly at the threshold counts
+        ([-900, -200.1], 2, 2, (None, False, False)),  # just below does not
+        ([-100, -900], 1, 1, (1, True, True)),  # episode 1 (the random one) counts
+        ([-100, -900], 1, 2, (1, True, False)),
+        ([-900, -100, -900], None, None, (2, True, False)),  # no limits: the whole curve
+        ([None, -150, None, -100], 2, 4, (2, True, True)),  # None: not evaluated, skipped
+        ([-150, math.nan], 1, 2, (1, True, False)),  # NaN is never at the threshold
+    ],
+)
+def test_reach_stays(curve, reach_by, stays_through, expected):
+    assert reach_stays(curve, -200.0, reach_by, stays_through) == expected
+
+
+def test_reach_stays_sparse_mapping_and_bad_input():
+    # DDPG-style evaluations every 5 episodes: episode -> return
+    assert reach_stays({5: -300.0, 10: -150.0}, -200, 10, 10) == (10, True, True)
+    assert reach_stays({10: -150.0, 5: -300.0}, -200, 5, 10) == (10, False, False)
+    assert reach_stays({}, -200, 3, 3) == (None, False, False)
+    with pytest.raises(ValueError, match="reach_by"):
+        reach_stays([0.0], 0.0, 3, 2)
+    with pytest.raises(ValueError, match="threshold"):
+        reach_stays([0.0], math.nan)
+    with pytest.raises(ValueError, match="numbered from 1"):
+        reach_stays({0: 1.0}, 0.0)
+
+
+# -------------------------------------------------------------------------------- spec files
+def _spec_file(tmp_path: Path, text: str, name: str = "exp") -> Path:
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+BASE = 'agent = "bps"\nenv = "Pendulum-v1"\nseeds = [0]\nepisodes = 2\n'
+
+
+def _one_line_error(excinfo: pytest.ExceptionInfo) -> str:
+    text = str(excinfo.value)
+    assert "\n" not in text
+    return text
+
+
+def test_spec_loading_and_one_line_errors(tmp_path):
+    spec = load_spec(_spec_file(tmp_path, BASE + "threshold = -200\nreach_by = 1\n"))
+    assert spec.name == "exp" and spec.seeds == (0,) and spec.criteria == (-200.0, 1, 2)
+    with pytest.raises(FileNotFoundError) as e:
+        load_spec(tmp_path / "nope.toml")
+    assert "nope.toml" in _one_line_error(e)
+    cases = [
+        (BASE + "foo = 1\n", "unknown key 'foo'"),
+        (BASE.replace("episodes = 2", 'episodes = "two"'), "episodes must be an integer"),
+        (BASE.replace("seeds = [0]", "seeds = [0, 0]"), "repeat"),
+        (BASE + "reach_by = 1\n", "needs a threshold"),
+        (BASE + "threshold = 1\nreach_by = 3\n", "reach_by must be an integer in"),
+        (BASE.replace('"bps"', '"ppo"'), "agent must be one of"),
+        (BASE + "[overrides]\nepisodes = 3\n", "top level"),
+        (BASE + "seeds = [1]\n", "not valid TOML"),
+        ('agent = "bps"\nseeds = [0]\nepisodes = 2\n', "missing key 'env'"),
+    ]
+    for text, message in cases:
+        with pytest.raises(ValueError) as e:
+            load_spec(_spec_file(tmp_path, text))
+        assert message in _one_line_error(e), text
+
+
+def test_override_merge_and_errors(tmp_path):
+    spec = load_spec(
+        _spec_file(
+            tmp_path,
+            BASE + '[overrides]\nhidden = [4, 4]\nincumbent_horizon = "none"\n'
+            "[overrides.cmaes]\npopsize = 5\n[overrides.reward_prior]\nprior_std = 50\n",
+        )
+    )
+    config, resolved = resolve_config(spec)
+    assert config.hidden == (4, 4) and config.incumbent_horizon is None
+    assert config.episodes == 2 and config.cmaes.popsize == 5
+    assert config.cmaes.generations == type(config.cmaes)().generations  # merged key-wise
+    assert config.reward_prior.prior_std == 50.0 and config.reward_prior.noise_std == 1.0
+    assert resolved["hidden"] == [4, 4] and json.loads(json.dumps(resolved)) == resolved
+    cases = [
+        ("horizn = 3\n", "unknown config key 'horizn'"),
+        ("[cmaes]\npopsiz = 3\n", "unknown config key 'cmaes.popsiz'"),
+        ('belief_tracking = "no"\n', "'belief_tracking' must be a boolean"),
+        ("horizon = 2.5\n", "'horizon' must be an integer"),
+        ("horizon = 0\n", "horizon must be an integer >= 1"),  # the config's own check
+        ('hidden = [4, "a"]\n', "'hidden' must be a list"),
+    ]
+    for text, message in cases:
+        text = text.replace("[cmaes]", "[overrides.cmaes]")
+        body = BASE + ("" if text.startswith("[") else "[overrides]\n") + text
+        with pytest.raises(ValueError) as e:
+            resolve_config(load_spec(_spec_file(tmp_path, body)))
+        assert message in _one_line_error(e), text
+
+
+def test_repo_experiments_load_and_resolve():
+    specs = {s.name: s for s in list_specs(EXPERIMENTS)}
+    for name in ("smoke", "pendulum_defaults", "mountaincar_defaults", "pendulum_ddpg"):
+        assert name in specs
+    for spec in specs.values():
+        _, resolved = resolve_config(spec)
+        if spec.agent == "bps":
+            assert resolved["episodes"] == spec.episodes and resolved["env_id"] == spec.env
+    assert resolve_config(specs["pendulum_no_tracking"])[1]["belief_tracking"] is False
+    assert resolve_config(specs["pendulum_ddpg"])[1]["eval_every"] == 1
+
+
+# ------------------------------------------------------------------------------ end to end
+@pytest.fixture(scope="module")
+def smoke_results(tmp_path_factory):
+    """The smoke experiment run once, 1 worker process, into a temporary results dir."""
+    results = tmp_path_factory.mktemp("results")
+    spec = load_spec(EXPERIMENTS / "smoke.toml")
+    seen = []
+    rows = run_experiment(spec, results, workers=1, on_row=lambda r, reused: seen.append(reused))
+    return spec, results, rows, seen
+
+
+def test_smoke_end_to_end_rows(smoke_results):
+    spec, results, rows, seen = smoke_results
+    assert seen == [False, False]
+    assert [r["seed"] for r in rows] == [0, 1]
+    commit, _ = git_state()
+    _, resolved = resolve_config(spec)
+    for row in rows:
+        assert row["schema"] == ROW_SCHEMA and row["experiment"] == "smoke"
+        assert row["commit"] == commit and isinstance(row["dirty"], bool)
+        assert row["config"] == resolved and row["torch_threads"] == 1
+        assert set(row["versions"]) >= {"torch", "numpy", "cma", "gymnasium"}
+        assert row["wall_s"] > 0
+        assert [h["episode"] for h in row["history"]] == [1, 2]
+        assert all("eval/mean_return" in h and "return" in h for h in row["history"])
+        assert "rollout/imagined_return_H" in row["history"][1]
+        assert any(k.startswith("cmaes/") for k in row["history"][1])
+    assert read_rows(results / "smoke.jsonl") == rows
+
+
+def test_resume_skips_done_seeds(smoke_results):
+    spec, results, rows, _ = smoke_results
+    seen = []
+    again = run_experiment(spec, results, workers=1, on_row=lambda r, reused: seen.append(reused))
+    assert seen == [True, True] and again == rows
+    assert len(read_rows(results / "smoke.jsonl")) == 2
+    states = experiment_status(spec, results)
+    assert [s["state"] for s in states] == ["done", "done"]
+
+
+def test_other_commit_refused_unless_rerun(smoke_results, tmp_path):
+    spec, results, rows, _ = smoke_results
+    path = tmp_path / "smoke.jsonl"
+    shutil.copy(results / "smoke.jsonl", path)
+    old = [dict(rows[0]), {**rows[1], "commit": "0123456789abcdef0123456789abcdef01234567"}]
+    path.write_text("".join(json.dumps(r) + "\n" for r in old))
+    with pytest.raises(ExperimentMismatchError) as e:
+        run_experiment(spec, tmp_path, workers=1)
+    assert "commit 0123456789ab" in _one_line_error(e) and "--rerun" in str(e.value)
+    assert [s["state"] for s in experiment_status(spec, tmp_path)] == ["done", "stale"]
+    # another config at the same commit is refused too
+    path.write_text(json.dumps({**rows[0], "config_sha": "x"}) + "\n")
+    with pytest.raises(ExperimentMismatchError, match="another config"):
+        run_experiment(spec, tmp_path, seeds=[0], workers=1)
+    # --rerun moves the old rows aside (seed 0 only: nothing left to train)
+    path.write_text("".join(json.dumps(r) + "\n" for r in old))
+    kept = run_experiment(spec, tmp_path, seeds=[0], workers=1, rerun=True)
+    assert kept == [rows[0]] and read_rows(path) == [rows[0]]
+    assert read_rows(tmp_path / "smoke.0123456789ab.jsonl") == [old[1]]
+
+
+def test_cli_status_and_bad_workers(smoke_results):
+    _, results, _, _ = smoke_results
+    cli = [sys.executable, str(ROOT / "scripts" / "experiment.py"), "--results", str(results)]
+    out = subprocess.run([*cli, "status", "smoke"], capture_output=True, text=True, check=True)
+    assert "2 / 2 seeds done" in out.stdout
+    bad = subprocess.run([*cli, "run", "smoke", "--workers", "999"], capture_output=True, text=True)
+    assert bad.returncode == 1 and bad.stderr.count("\n") == 1 and "workers" in bad.stderr
+
+
+# ------------------------------------------------------------------------------------ report
+def test_report_regions_check_and_write(smoke_results, tmp_path):
+    _, results, _, _ = smoke_results
+    by_name, _ = collect_rows(results)
+    sections = markdown_sections(by_name, EXPERIMENTS)
+    assert set(sections) == {"smoke", "summary"}
+    assert "| seed | 1 | 2 | first >= -1500.0 | reach | stays | wall (s) |" in sections["smoke"]
+    assert "| smoke | bps | Pendulum-v1 | 2 | 2 |" in sections["summary"]
+    md = tmp_path / "README.md"
+    md.write_text(
+        "# Title\n\n<!-- report:smoke -->\nold\n<!-- /report:smoke -->\n\ntext\n\n"
+        "<!-- report:summary --><!-- /report:summary -->\n"
+    )
+    assert stale_regions(md.read_text(), sections) == ["smoke", "summary"]
+    fresh = render_regions(md.read_text(), sections)
+    assert fresh.startswith("# Title\n\n<!-- report:smoke -->\n**smoke**") and "\ntext\n" in fresh
+    assert stale_regions(fresh, sections) == [] and render_regions(fresh, sections) == fresh
+    with pytest.raises(ValueError, match="no experiment with rows"):
+        render_regions("<!-- report:nope -->\n<!-- /report:nope -->", sections)
+    with pytest.raises(ValueError, match="no matching"):
+        stale_regions("<!-- report:smoke -->\n", sections)
+
+    cli = [sys.executable, str(ROOT / "scripts" / "report.py"), "--results", str(results)]
+    cli += ["--experiments", str(EXPERIMENTS), "--docs", str(tmp_path / "docs")]
+    check = subprocess.run([*cli, "--check", str(md)], capture_output=True, text=True)
+    assert check.returncode == 1 and check.stderr.count("\n") == 1 and "smoke" in check.stderr
+    subprocess.run([*cli, "--write", str(md), "--no-figures"], check=True, capture_output=True)
+    assert md.read_text() == fresh
+    check = subprocess.run([*cli, "--check", str(md)], capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+    md.write_text(fresh.replace("| 0 |", "| 0 | 1 |", 1))  # a changed table is detected
+    assert subprocess.run([*cli, "--check", str(md)], capture_output=True).returncode == 1
+
+
+def test_report_figures(smoke_results, tmp_path):
+    _, _, rows, _ = smoke_results
+    by_name = {"smoke": rows, "smoke_copy": [{**r, "experiment": "smoke_copy"} for r in rows]}
+    paths = write_figures(by_name, tmp_path, EXPERIMENTS)
+    names = sorted(p.name for p in paths)
+    assert names == ["compare_Pendulum-v1.png", "curve_smoke.png", "curve_smoke_copy.png"]
+    assert all(p.read_bytes()[:4] == b"\x89PNG" for p in paths)
+
+
+# --------------------------------------------------------------------------------------- ray
+def test_ray_backend(tmp_path):
+    ray = pytest.importorskip("ray")
+    spec = load_spec(EXPERIMENTS / "smoke.toml")
+    ray.init(num_cpus=1, include_dashboard=False, logging_level="ERROR")
+    try:
+        rows = run_experiment(spec, tmp_path, seeds=[1], backend="ray")
+    finally:
+        ray.shutdown()
+    assert [r["seed"] for r in rows] == [1] and rows[0]["torch_threads"] == 1
+    assert read_rows(tmp_path / "smoke.jsonl") == rows
