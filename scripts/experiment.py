@@ -22,13 +22,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from agents.runner import experiment_status, run_experiment  # noqa: E402
 from bayes_policy_search.experiment import (  # noqa: E402
     ExperimentSpec,
-    experiment_status,
     list_specs,
     load_spec,
     read_rows,
-    run_experiment,
     seed_summary,
 )
 

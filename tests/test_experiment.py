@@ -11,17 +11,15 @@ from pathlib import Path
 
 import pytest
 
+from agents.runner import experiment_status, resolve_config, run_experiment
 from bayes_policy_search.experiment import (
     ROW_SCHEMA,
     ExperimentMismatchError,
-    experiment_status,
     git_state,
     list_specs,
     load_spec,
     reach_stays,
     read_rows,
-    resolve_config,
-    run_experiment,
 )
 from bayes_policy_search.report import (
     collect_rows,

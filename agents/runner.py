@@ -1,0 +1,349 @@
+"""The experiment runner: trains the agents of a named experiment, one seed per process
+(a local pool or Ray), and stores their result rows (schema and the pure parts, spec files,
+rows, the reach/stays rule, in :mod:`bayes_policy_search.experiment`).
+
+It lives beside the agents because it builds them; the library below never imports agents.
+Thread counts are set only inside the worker processes it starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from bayes_policy_search.experiment import (
+    ROW_SCHEMA,
+    ExperimentMismatchError,
+    ExperimentSpec,
+    _canonical,
+    _is_int,
+    _merge,
+    _one_line,
+    _versions,
+    config_sha,
+    episode_records,
+    git_state,
+    read_rows,
+)
+
+__all__ = ["experiment_status", "resolve_config", "run_experiment", "run_seed"]
+
+
+def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
+    """The agent config of ``spec`` and its fully resolved dict (plain JSON types).
+
+    "bps": ``thesis_config(spec.env)`` with the overrides merged into its ``to_dict()`` and
+    ``episodes = spec.episodes``, built by ``BPSConfig.from_dict``. "ddpg": the zoo settings
+    for the env (``DDPGConfig()`` for other ids) with the overrides.
+
+    Raises:
+        ValueError: one line naming an unknown override key or a value of the wrong type.
+    """
+    where = f"experiment {spec.name!r}"
+    if spec.agent == "bps":
+        try:
+            from bayes_policy_search import thesis_config
+        except ImportError:
+            from bayes_policy_search.config import thesis_config
+        base = thesis_config(spec.env)
+        cls: Any = type(base)  # BPSConfig
+        merged = _merge(base.to_dict(), spec.overrides, cls, where)
+        merged["episodes"] = spec.episodes
+        try:
+            config = cls.from_dict(merged)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {_one_line(e)}") from None
+        resolved = config.to_dict()
+    else:
+        from agents.ddpg import ZOO_CONFIGS, DDPGConfig
+
+        base = ZOO_CONFIGS.get(spec.env, DDPGConfig())
+        merged = _merge(dataclasses.asdict(base), spec.overrides, DDPGConfig, where)
+        try:
+            config = DDPGConfig(**merged)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {_one_line(e)}") from None
+        resolved = dataclasses.asdict(config)
+    return config, _canonical(resolved)
+
+
+def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
+    """Train one agent of ``spec`` with ``seed`` and return its result row.
+
+    Runs with whatever torch thread count the calling process has (the workers of
+    :func:`run_experiment` set one). The row (:data:`ROW_SCHEMA` 1), plain JSON types:
+
+    - ``schema`` (int), ``experiment`` (name), ``agent``, ``env``, ``seed``, ``episodes``
+    - ``commit`` (``git rev-parse HEAD``), ``dirty`` (bool, see :func:`git_state`)
+    - ``config``: the fully resolved agent config (:func:`resolve_config`);
+      ``config_sha``: the first 12 hex digits of the sha256 of agent, env, episodes and config
+    - ``spec``: the experiment spec as run (:meth:`ExperimentSpec.to_dict`)
+    - ``versions``: python, torch, numpy, cma, gymnasium, stable_baselines3,
+      bayes_policy_search (None where not installed); ``torch_threads`` (int)
+    - ``started`` (UTC, ISO 8601), ``wall_s``: seconds to build and train the agent
+    - ``history``: one record per real episode, in order, with the keys of ``agent.history``
+      among ``episode`` (1-based), ``return``, ``steps``, ``eval/mean_return``,
+      ``eval/std_return``, ``rollout/imagined_return_H``, ``rollout/real_return_H`` and every
+      numeric ``cmaes/*``, where present (DDPG: ``eval/*`` only at evaluation points);
+      non-finite numbers are stored as null
+    """
+    import torch
+
+    config, resolved = resolve_config(spec)
+    commit, dirty = git_state()
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    t0 = time.perf_counter()
+    if spec.agent == "bps":
+        from agents.bps import BayesPolicySearchAgent
+
+        agent: Any = BayesPolicySearchAgent(spec.env, config, seed=seed)
+        agent.learn()
+    else:
+        from agents.ddpg import DDPGAgent
+
+        agent = DDPGAgent(spec.env, config, seed=seed)
+        agent.learn(episodes=spec.episodes)
+    wall = time.perf_counter() - t0
+    return {
+        "schema": ROW_SCHEMA,
+        "experiment": spec.name,
+        "agent": spec.agent,
+        "env": spec.env,
+        "seed": int(seed),
+        "episodes": spec.episodes,
+        "commit": commit,
+        "dirty": dirty,
+        "config": resolved,
+        "config_sha": config_sha(spec.agent, spec.env, spec.episodes, resolved),
+        "spec": spec.to_dict(),
+        "versions": _versions(),
+        "torch_threads": torch.get_num_threads(),
+        "started": started,
+        "wall_s": wall,
+        "history": episode_records(agent.history),
+    }
+
+
+def _matches(row: Mapping[str, Any], commit: str, sha: str) -> bool:
+    return row.get("commit") == commit and row.get("config_sha") == sha
+
+
+def experiment_status(
+    spec: ExperimentSpec, results_dir: str | os.PathLike, seeds: Sequence[int] | None = None
+) -> list[dict[str, Any]]:
+    """Per seed of ``spec`` (or ``seeds``) plus any extra seeds stored: ``seed``, ``state``
+    ("done": a row of the current commit and config; "stale": only rows of another commit or
+    config; "missing"), ``commit``, ``dirty``, ``config_sha``, ``wall_s`` of its row (None
+    where missing), and ``current`` (whether that row would be reused by a run now)."""
+    _, resolved = resolve_config(spec)
+    commit, _ = git_state()
+    sha = config_sha(spec.agent, spec.env, spec.episodes, resolved)
+    rows = read_rows(Path(results_dir) / f"{spec.name}.jsonl")
+    by_seed: dict[int, list[dict[str, Any]]] = {}
+    for row in rows:
+        by_seed.setdefault(int(row["seed"]), []).append(row)
+    wanted = list(seeds if seeds is not None else spec.seeds)
+    out = []
+    for seed in wanted + sorted(set(by_seed) - set(wanted)):
+        found = by_seed.get(seed, [])
+        current = [r for r in found if _matches(r, commit, sha)]
+        row = (current or found or [None])[0]
+        out.append(
+            {
+                "seed": seed,
+                "state": "done" if current else ("stale" if found else "missing"),
+                "commit": None if row is None else row.get("commit"),
+                "dirty": None if row is None else row.get("dirty"),
+                "config_sha": None if row is None else row.get("config_sha"),
+                "wall_s": None if row is None else row.get("wall_s"),
+                "current": bool(current),
+            }
+        )
+    return out
+
+
+def run_experiment(
+    spec: ExperimentSpec,
+    results_dir: str | os.PathLike,
+    *,
+    seeds: Sequence[int] | None = None,
+    workers: int | None = None,
+    backend: str = "local",
+    rerun: bool = False,
+    on_row: Callable[[dict[str, Any], bool], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run the seeds of ``spec`` that have no current row; append each new row, as it
+    finishes, to ``results_dir/NAME.jsonl``.
+
+    Args:
+        seeds: seeds to run (default ``spec.seeds``).
+        workers: parallel runs; each in its own process with one torch thread (default
+            ``min(2, cpu count)``; at most the cpu count, local backend; Ray: the CPUs given
+            to ``ray.init`` when this call starts Ray).
+        backend: "local" (a spawn-context ``ProcessPoolExecutor``) or "ray" (Ray remote tasks;
+            uses a running Ray if ``ray.is_initialized()``, else starts and later stops one).
+        rerun: move rows of another commit or config aside into
+            ``results_dir/NAME.COMMIT.jsonl`` (appended to, never overwritten) and run anew.
+            Rows of the current commit and config are reused either way.
+        on_row: ``on_row(row, reused)`` for every requested seed, as its row is known.
+
+    Returns:
+        The rows of the requested seeds (reused and new), sorted by seed.
+
+    Raises:
+        ExperimentMismatchError: stored rows of another commit or config and not ``rerun``.
+        ValueError: bad ``workers``/``backend`` or a bad spec override (before any run).
+        RuntimeError: some seeds failed (the rows of the others are stored).
+    """
+    cpus = os.cpu_count() or 1
+    if workers is None:
+        workers = min(2, cpus)
+    if not _is_int(workers) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, received {workers!r}")
+    if backend == "local" and workers > cpus:
+        raise ValueError(f"workers={workers} exceeds the {cpus} CPUs here; use at most {cpus}")
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', received {backend!r}")
+    seeds = list(spec.seeds if seeds is None else seeds)
+    if not all(_is_int(s) and s >= 0 for s in seeds):
+        raise ValueError(f"seeds must be integers >= 0, received {seeds!r}")
+    _, resolved = resolve_config(spec)  # a bad override fails here, before any process starts
+    commit, _ = git_state()
+    sha = config_sha(spec.agent, spec.env, spec.episodes, resolved)
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    path = results_dir / f"{spec.name}.jsonl"
+    rows = read_rows(path)
+    stale = [r for r in rows if not _matches(r, commit, sha)]
+    if stale:
+        old = str(stale[0].get("commit") or "unknown")
+        if not rerun:
+            what = "another config" if old == commit else f"commit {old[:12]}"
+            raise ExperimentMismatchError(
+                f"{path} holds {len(stale)} row(s) of {what} (now {commit[:12]}, config "
+                f"{sha}); rerun with --rerun (rerun=True) to move them to "
+                f"{results_dir / f'{spec.name}.{old[:12]}.jsonl'} and run again"
+            )
+        _move_aside(path, rows, stale, results_dir, spec.name)
+        rows = [r for r in rows if _matches(r, commit, sha)]
+    done: dict[int, dict[str, Any]] = {}
+    for row in rows:
+        done.setdefault(int(row["seed"]), row)
+    out = [done[s] for s in seeds if s in done]
+    if on_row is not None:
+        for row in out:
+            on_row(row, True)
+    todo = [s for s in seeds if s not in done]
+    if not todo:
+        return sorted(out, key=lambda r: r["seed"])
+
+    def store(row: dict[str, Any]) -> None:
+        with path.open("a") as f:
+            f.write(json.dumps(row, sort_keys=True) + "\n")
+        out.append(row)
+        if on_row is not None:
+            on_row(row, False)
+
+    if backend == "local":
+        failures = _run_local(spec, todo, workers, store)
+    else:
+        failures = _run_ray(spec, todo, workers, store)
+    if failures:
+        seed, err = failures[0]
+        raise RuntimeError(
+            f"experiment {spec.name!r}: seeds {[s for s, _ in failures]} failed (rows of the "
+            f"others are in {path}); first, seed {seed}: {_one_line(err)}"
+        ) from err
+    return sorted(out, key=lambda r: r["seed"])
+
+
+def _move_aside(
+    path: Path, rows: list[dict[str, Any]], stale: list[dict[str, Any]], directory: Path, name: str
+) -> None:
+    """Append ``stale`` rows to ``NAME.COMMIT.jsonl`` per commit; rewrite ``path`` without
+    them (atomically: a temporary file, then ``os.replace``)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for row in stale:
+        groups.setdefault(str(row.get("commit") or "unknown")[:12], []).append(row)
+    for commit, group in groups.items():
+        with (directory / f"{name}.{commit}.jsonl").open("a") as f:
+            for row in group:
+                f.write(json.dumps(row, sort_keys=True) + "\n")
+    keep = [r for r in rows if not any(r is s for s in stale)]
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in keep))
+    os.replace(tmp, path)
+
+
+def _init_worker(threads: int = 1) -> None:
+    """Runs in a worker process only (never in the caller's): one torch thread."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _worker_run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
+    _init_worker(1)
+    return run_seed(spec, seed)
+
+
+def _run_local(
+    spec: ExperimentSpec, seeds: list[int], workers: int, store: Callable[[dict[str, Any]], None]
+) -> list[tuple[int, BaseException]]:
+    failures: list[tuple[int, BaseException]] = []
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(seeds)), mp_context=ctx, initializer=_init_worker
+    ) as pool:
+        futures: dict[Future[dict[str, Any]], int] = {
+            pool.submit(run_seed, spec, s): s for s in seeds
+        }
+        for fut in as_completed(futures):
+            try:
+                row = fut.result()
+            except Exception as e:  # the other seeds go on; reported together at the end
+                failures.append((futures[fut], e))
+                continue
+            store(row)
+    return failures
+
+
+def _run_ray(
+    spec: ExperimentSpec, seeds: list[int], workers: int, store: Callable[[dict[str, Any]], None]
+) -> list[tuple[int, BaseException]]:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(
+            "the ray backend needs Ray: pip install 'bayes-policy-search[ray]' (or pip install "
+            "ray), or use the local backend"
+        ) from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=workers, include_dashboard=False, logging_level="ERROR")
+    failures: list[tuple[int, BaseException]] = []
+    try:
+        task = ray.remote(num_cpus=1)(_worker_run_seed)
+        refs = {task.remote(spec, s): s for s in seeds}
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                try:
+                    row = ray.get(ref)
+                except Exception as e:
+                    failures.append((refs[ref], e))
+                    continue
+                store(row)
+    finally:
+        if started:
+            ray.shutdown()
+    return failures
