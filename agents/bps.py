@@ -26,7 +26,7 @@ import gymnasium
 import numpy as np
 import torch
 
-from agents import persistence
+from agents import dashboard, persistence
 from bayes_policy_search.belief import DenseBelief
 from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.envs import check_env_spaces
@@ -69,6 +69,8 @@ class BayesPolicySearchAgent:
         seed: seeds every random stream of the agent (``bayes_policy_search.seeding``).
         device: where rollouts run ("cpu", "cuda").
         tensorboard_log: a directory for TensorBoard events (None: no logging).
+        tensorboard_figures: model pictures after every fit (about 0.5 s per episode);
+            None: where matplotlib is installed.
         policy: an ``nn.Module`` with ``forward(s, e=None) -> a`` or a PopulationPolicy
             (None: the thesis MLP).
         reward_fn: ``(s, a, s') -> r`` in torch; the reward is then known (``reward="auto"``).
@@ -87,6 +89,7 @@ class BayesPolicySearchAgent:
         seed: int = 0,
         device: str | torch.device = "cpu",
         tensorboard_log: str | os.PathLike | None = None,
+        tensorboard_figures: bool | None = None,
         policy: Any = None,
         reward_fn: Callable | None = None,
         terminal_fn: Callable | None = None,
@@ -127,8 +130,10 @@ class BayesPolicySearchAgent:
         self.num_episodes, self.fit_count, self.generations = 0, 0, 0
         self.history: list[dict[str, Any]] = []
         self.tensorboard_log = tensorboard_log
+        self.figures = dashboard.resolve_figures(tensorboard_figures, tensorboard_log is not None)
         self.logger = Logger(tensorboard_log) if tensorboard_log is not None else None
         if self.logger is not None:
+            self.logger.layout("bps")
             self.logger.text("hyperparameters", c.to_json())
         self._eval_envs: list[gymnasium.Env] = []
 
@@ -147,6 +152,8 @@ class BayesPolicySearchAgent:
             if checkpoint_dir is not None:
                 self.checkpoint(checkpoint_dir)
         if self.logger is not None:
+            metrics = dashboard.final_metrics(self.history, self.task.solved_threshold)
+            self.logger.hparams(self.config.to_dict(), metrics, step=self.num_episodes)
             self.logger.flush()
         return self
 
@@ -256,6 +263,8 @@ class BayesPolicySearchAgent:
         ep = run_episode(self.env, self, seed=seed, max_steps=c.max_episode_steps)
         scalars["time/episode_s"] = time.perf_counter() - t2
         scalars.update(self.world.one_step_error(ep))
+        if self.figures:
+            dashboard.log_model_figures(self, ep, self.num_episodes + 1)
         s0 = torch.as_tensor(ep.observations[0])
         scalars["rollout/imagined_return_H"] = self.search.imagined_return(
             self.policy.get_flat(), s0, engine
@@ -266,6 +275,8 @@ class BayesPolicySearchAgent:
 
     def _on_generation(self, entry: dict[str, Any]) -> None:
         self.generations += 1
+        if self.logger is not None:
+            self.logger.generation(self.generations, entry["fitness"], entry["sigma"])
         if self.callback is not None:
             self.callback("generation", {"episode": self.num_episodes, **entry})
 
@@ -283,10 +294,14 @@ class BayesPolicySearchAgent:
     def _add_episode(self, ep: Episode, scalars: dict[str, Any]) -> None:
         self.world.add_episode(ep)
         self.num_episodes += 1
+        env_steps = sum(len(r) for r in self.world.data["rew"])
         info: dict[str, Any] = {
             "episode": self.num_episodes,
             "return": ep.total_return,
             "steps": ep.steps,
+            "rollout/episode_return": ep.total_return,
+            "rollout/episode_steps": ep.steps,
+            "rollout/env_steps": env_steps,
             **scalars,
         }
         n = self.config.eval_episodes
@@ -310,13 +325,7 @@ class BayesPolicySearchAgent:
             )
         self.history.append(info)
         if self.logger is not None:
-            step, env_steps = self.num_episodes, sum(len(r) for r in self.world.data["rew"])
-            self.logger.scalar("rollout/episode_return", ep.total_return, step)
-            self.logger.scalar("rollout/episode_steps", ep.steps, step)
-            self.logger.scalar("rollout/env_steps", env_steps, step)
-            for k, v in info.items():
-                if "/" in k and isinstance(v, (int, float)) and np.isfinite(v):
-                    self.logger.scalar(k, v, step)
+            self.logger.episode(self.num_episodes, info, env_steps=env_steps)
         if self.callback is not None:
             self.callback("episode", info)
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -102,10 +102,13 @@ class _EpisodeRecorder(BaseCallback):
                 ).mean
             a.history.append(info)
             if a.logger is not None:
-                a.logger.scalar("rollout/episode_return", self.ret, a.num_episodes)
-                a.logger.scalar("rollout/env_steps", a.env_steps, a.num_episodes)
-                if "eval/mean_return" in info:
-                    a.logger.scalar("eval/mean_return", info["eval/mean_return"], a.num_episodes)
+                scalars = {
+                    "rollout/episode_return": self.ret,
+                    "rollout/episode_steps": self.steps,
+                    "rollout/env_steps": a.env_steps,
+                    **{k: v for k, v in info.items() if "/" in k},
+                }
+                a.logger.episode(a.num_episodes, scalars, env_steps=a.env_steps)
             if a.callback is not None:
                 a.callback("episode", info)
             self.ret, self.steps = 0.0, 0
@@ -170,6 +173,9 @@ class DDPGAgent:
         self.num_episodes, self.env_steps = 0, 0
         self.history: list[dict[str, Any]] = []
         self.logger = Logger(tensorboard_log) if tensorboard_log is not None else None
+        if self.logger is not None:
+            self.logger.layout("ddpg")
+            self.logger.text("hyperparameters", json.dumps(asdict(self.config), indent=2))
 
     def learn(self, episodes: int | None = None, total_timesteps: int | None = None) -> DDPGAgent:
         """Train until ``episodes`` training episodes in total (or ``total_timesteps`` more env

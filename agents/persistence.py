@@ -118,7 +118,11 @@ def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
         )
     if agent.logger is not None:  # continue the curves: drop events past the checkpoint
         agent.logger.close()
-        agent.logger = Logger(agent.tensorboard_log, purge_step=agent.num_episodes + 1)
+        env_steps = sum(len(r) for r in agent.world.data["rew"])
+        agent.logger = Logger(
+            agent.tensorboard_log, purge_step=agent.num_episodes + 1,
+            generation_purge_step=agent.generations + 1, env_steps_purge_step=env_steps + 1,
+        )  # fmt: skip
     return agent
 
 

@@ -91,7 +91,7 @@ _MODEL: dict[str, list[Any]] = {
     ],
 }
 _SEARCH: dict[str, list[Any]] = {
-    "CMA-ES fitness per generation (best, mean, median; lower is better)": [
+    "CMA-ES fitness per generation (imagined return: best, mean, median)": [
         "Multiline",
         _exact("cmaes_gen/best", "cmaes_gen/mean", "cmaes_gen/median"),
     ],
@@ -263,11 +263,11 @@ class Logger:
 
         Args:
             step: the global generation count (across epochs and restarts), not the episode.
-            fitnesses: (C,) the generation's fitness values (lower is better); non-finite ones
-                are left out of the statistics.
+            fitnesses: (C,) the generation's fitness values, higher is better (the mean
+                imagined return of each candidate); non-finite ones are left out.
             sigma: CMA-ES's step size after this generation.
 
-        Writes ``cmaes_gen/best`` (the minimum), ``cmaes_gen/mean``, ``cmaes_gen/median``
+        Writes ``cmaes_gen/best`` (the maximum), ``cmaes_gen/mean``, ``cmaes_gen/median``
         (only when some fitness is finite) and ``cmaes_gen/sigma``, on the generation axis.
         """
         if hasattr(fitnesses, "detach"):
@@ -277,7 +277,7 @@ class Logger:
             raise ValueError(f"fitnesses: expected shape (C,) with C >= 1, got {f.shape}")
         f = f[np.isfinite(f)]
         if f.size:
-            self.scalar("cmaes_gen/best", float(f.min()), step, axis="generation")
+            self.scalar("cmaes_gen/best", float(f.max()), step, axis="generation")
             self.scalar("cmaes_gen/mean", float(f.mean()), step, axis="generation")
             self.scalar("cmaes_gen/median", float(np.median(f)), step, axis="generation")
         self.scalar("cmaes_gen/sigma", float(sigma), step, axis="generation")

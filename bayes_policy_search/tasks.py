@@ -67,6 +67,8 @@ class Task:
     """(S,) diagonal of W in that cost (0 drops a dimension, e.g. a velocity); None: ones"""
     cost_width: float = 0.5
     """w in that cost"""
+    solved_threshold: float | None = None
+    """the evaluation return that counts as solved (logged as episodes to threshold)"""
     settings: Mapping[str, Any] = field(default_factory=dict)
     """the thesis settings of this task: overrides of :class:`BPSConfig`'s defaults"""
     env_factory: Callable[[], gymnasium.Env] | None = None
@@ -210,6 +212,7 @@ THESIS_TASKS: dict[str, Task] = {
             reward_inputs="sa",
             target_state=(1.0, 0.0, 0.0),
             cost_weights=(1.0, 1.0, 0.0),  # chord distance of the unit pole's tip to upright
+            solved_threshold=-200.0,
             settings={
                 "horizon": 35,
                 "particles": 30,
@@ -228,6 +231,7 @@ THESIS_TASKS: dict[str, Task] = {
             target_state=(rewards.MOUNTAIN_CAR_GOAL_POSITION, 0.0),
             cost_weights=(1.0, 0.0),
             cost_width=0.3,
+            solved_threshold=90.0,
             settings={
                 "episodes": 3,
                 "horizon": 120,
@@ -250,6 +254,7 @@ THESIS_TASKS: dict[str, Task] = {
             shaped=True,
             target_state=(0.0, 0.0, 1.0, 0.0, 0.0),
             cost_weights=(1.0, 0.0, 1.0, 1.0, 0.0),
+            solved_threshold=950.0,
             settings=_BULLET,
         ),
         # The reward is a function of the pre-step state only (see envs/rewards.py).
@@ -261,6 +266,7 @@ THESIS_TASKS: dict[str, Task] = {
             reward_inputs="sa",
             target_state=(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0),
             cost_weights=(1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0),
+            solved_threshold=9100.0,
             settings=_BULLET,
         ),
         # Not a thesis task; its true reward is the same cos(pole angle).

@@ -139,7 +139,7 @@ class WorldModel:
         obs, act, rew, nxt = self.dataset()
         x = torch.cat([obs, act], -1)
         fit = self.dynamics.fit(x, nxt, iterations=c.fit_iterations)
-        out = {"model/dynamics_nll": fit.nll_per_point}
+        out = {"model/dynamics_fit_nll": fit.nll_per_point}
         if self.reward_model is not None:
             xr, y = self.reward_input(x, nxt), rew.unsqueeze(-1)
             hand_set = c.reward_prior is not None and not self.prior_rejected
@@ -154,26 +154,53 @@ class WorldModel:
                     self.prior_rejected = True
                     self.reward_model = self._make_reward_model(None)
                     fit = self.reward_model.fit(xr, y, iterations=c.fit_iterations)
-            out["model/reward_nll"] = fit.nll_per_point
+            out["model/reward_fit_nll"] = fit.nll_per_point
             if c.reward_prior is not None:
                 out["model/reward_prior_rejected"] = float(self.prior_rejected)
         self.fitted = True
         return out
 
     def one_step_error(self, ep: Episode) -> dict[str, float]:
-        """One-step error of the fitted models on ``ep`` (before it is added)."""
+        """One-step error of the fitted models on ``ep`` (before it is added): RMSE and mean
+        negative log predictive density per state dimension (raw units), overall RMSE and
+        NLL (normalised units), and the reward's RMSE."""
         x = torch.as_tensor(np.concatenate([ep.observations, ep.actions], -1))
         nxt = torch.as_tensor(ep.next_observations)
-        mean, _ = self.dynamics.predict(x)
+        mean, var = self.dynamics.predict(x)
+        err2 = (mean - nxt).pow(2)
         out = {
-            "model/dynamics_one_step_rmse": float((mean - nxt).pow(2).mean().sqrt()),
+            "model/dynamics_one_step_rmse": float(err2.mean().sqrt()),
             "model/dynamics_one_step_nll": self.dynamics.negative_log_likelihood(x, nxt),
         }
+        nll = 0.5 * (torch.log(2 * torch.pi * var) + err2 / var)
+        for i in range(self.state_dim):
+            out[f"model/dynamics_rmse/{i}"] = float(err2[:, i].mean().sqrt())
+            out[f"model/dynamics_nll/{i}"] = float(nll[:, i].mean())
         if self.reward_model is not None:
             rm, _ = self.reward_model.predict(self.reward_input(x, nxt))
             r = torch.as_tensor(ep.rewards)
-            out["model/reward_one_step_rmse"] = float((rm[:, 0] - r).pow(2).mean().sqrt())
+            out["model/reward_rmse"] = float((rm[:, 0] - r).pow(2).mean().sqrt())
         return out
+
+    def imagine_under_actions(
+        self, s0: Tensor, actions: Tensor, num: int, generator: torch.Generator
+    ) -> Tensor:
+        """``(num, T + 1, S)`` imagined trajectories from ``s0 (S,)`` under the logged
+        ``actions (T, A)`` (thesis Figs 4.4/4.7: the model's multi-step view of an episode),
+        each particle tracking its own belief as in a rollout."""
+        policy = _ActionReplay(actions.to(torch.float64), self.state_dim)
+        c = self.config
+        engine = RolloutEngine(
+            self.dynamics, policy, horizon=actions.shape[0], gamma=1.0,
+            reward_model=self.reward_model,
+            reward_fn=self.reward_fn if self.reward_model is None else None,
+            reward_inputs=c.reward_inputs, track_belief=c.belief_tracking,
+            state_low=self.state_low, state_high=self.state_high,
+        )  # fmt: skip
+        starts = s0.reshape(1, -1).expand(num, -1).to(torch.float64)
+        noise = engine.draw_noise(num, generator)
+        res = engine.evaluate(torch.zeros(1, 1, dtype=torch.float64), starts, noise, record=True)
+        return res.states[0]
 
     # ------------------------------------------------------------------ imagined rollouts
     def rollout_engine(
@@ -258,3 +285,23 @@ class WorldModel:
             self.embedding.load_state_dict(state["embedding"])
         self.data = {k: [t.numpy() for t in state["data"][k]] for k in _DATA_KEYS}
         self.fitted = bool(state["fitted"])
+
+
+class _ActionReplay:
+    """A population "policy" that replays logged actions, one row per rollout step (for
+    :meth:`WorldModel.imagine_under_actions`; it ignores states and parameters)."""
+
+    belief_dim = 0
+    num_params = 1
+
+    def __init__(self, actions: Tensor, state_dim: int) -> None:
+        self.actions, self.state_dim, self.t = actions, state_dim, 0
+        self.action_dim = actions.shape[-1]
+
+    def get_flat(self) -> Tensor:
+        return torch.zeros(1, dtype=torch.float64)
+
+    def population_forward(self, thetas: Tensor, s: Tensor, e: Tensor | None = None) -> Tensor:
+        a = self.actions[self.t].expand(*s.shape[:-1], self.action_dim)
+        self.t += 1
+        return a

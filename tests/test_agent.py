@@ -210,7 +210,7 @@ def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
     for tag in (
         "rollout/episode_return",
         "eval/mean_return",
-        "model/dynamics_nll",
+        "model/dynamics_fit_nll",
         "cmaes/best_fitness",
         "time/fit_s",
         "rollout/imagined_return_H",
@@ -219,6 +219,16 @@ def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
         assert tag in tags, tags
     assert [e.step for e in acc.Scalars("eval/mean_return")] == [1, 2, 3]
     assert [e.step for e in acc.Scalars("cmaes/kept_incumbent")] == [3]
+    # the dashboard: layout, per-generation search curves, model pictures, hparams
+    assert "custom_scalars__config__" in acc.Tags()["tensors"]
+    assert [e.step for e in acc.Images("model/one_step")] == [2, 3]
+    assert [e.step for e in acc.Images("model/imagined_trajectories")] == [2, 3]
+    assert "_hparams_/session_start_info" in acc.PluginTagToContent("hparams")
+    assert acc.Scalars("hparam/last_eval_return")[-1].step == 3
+    gens = EventAccumulator(str(run_dir / "generations"))
+    gens.Reload()
+    # 2 epochs x 2 searches (warm start + 1 restart) x 2 generations, on one global counter
+    assert [e.step for e in gens.Scalars("cmaes_gen/best")] == list(range(1, 9))
 
 
 def test_train_script_bad_env_message(tmp_path):

@@ -171,13 +171,13 @@ def test_episode_writes_finite_tags_and_env_steps_axis(tmp_path):
 
 def test_generation_statistics(tmp_path):
     with Logger(tmp_path) as lg:
-        lg.generation(7, np.array([3.0, 1.0, np.nan, 2.0, 10.0]), sigma=0.8)
+        lg.generation(7, np.array([3.0, 1.0, np.nan, 2.0, 10.0]), sigma=0.8)  # higher is better
         lg.generation(8, [np.inf, np.nan], sigma=0.7)  # nothing finite: sigma only
         with pytest.raises(ValueError, match=r"expected shape \(C,\).*\(2, 2\)"):
             lg.generation(9, np.zeros((2, 2)), sigma=1.0)
     gen = _acc(tmp_path / "generations")
     assert _steps(gen, "cmaes_gen/best") == [7]
-    assert _values(gen, "cmaes_gen/best") == [1.0]
+    assert _values(gen, "cmaes_gen/best") == [10.0]
     assert _values(gen, "cmaes_gen/mean") == [4.0]
     assert _values(gen, "cmaes_gen/median") == [2.5]
     assert _steps(gen, "cmaes_gen/sigma") == [7, 8]
@@ -263,7 +263,7 @@ def test_dashboard_as_tensorboard_serves_it(tmp_path):
     env = served("ddpg_run/env_steps", "return against env steps (eval mean, training episode)")
     assert [(s, v) for _, s, v in env["eval/mean_return_by_env_steps"]] == [(200, -9.0)]
     gen = served(
-        "bps_run/generations", "CMA-ES fitness per generation (best, mean, median; lower is better)"
+        "bps_run/generations", "CMA-ES fitness per generation (imagined return: best, mean, median)"
     )
     assert sorted(gen) == ["cmaes_gen/best", "cmaes_gen/mean", "cmaes_gen/median"]
     assert gen["cmaes_gen/median"][0][1:] == (60, 2.0)

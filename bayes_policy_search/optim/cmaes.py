@@ -142,7 +142,8 @@ class CMAESTrainer:
             fitness_fn: maps candidates (C, n) float64 to (C,) fitness to MAXIMISE (e.g. mean
                 imagined return). Non-finite entries are ranked last; all non-finite raises.
             x0: (n,) start of the search, e.g. the previous epoch's policy.
-            callback: called with each generation's history entry, after the update.
+            callback: called with each generation's history entry, after the update, plus
+                ``fitness``, the (C,) values as evaluated.
 
         Returns:
             A :class:`CMAESResult`.
@@ -172,6 +173,7 @@ class CMAESTrainer:
             thetas = torch.from_numpy(np.stack(candidates)).to(self.device)
             n_cand = thetas.shape[0]
             fitness = self._evaluate(fitness_fn, thetas, gen)
+            raw = fitness.copy()
 
             finite = np.isfinite(fitness)
             n_nonfinite = int(n_cand - finite.sum())
@@ -203,7 +205,7 @@ class CMAESTrainer:
             }
             history.append(entry)
             if callback is not None:
-                callback(dict(entry))
+                callback({**entry, "fitness": raw})  # (C,) as evaluated, NaN included
 
         if cfg.report == "mean":
             theta = np.array(es.result.xfavorite, dtype=np.float64)
