@@ -41,13 +41,15 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
 
     "bps": ``thesis_config(spec.env)`` with the overrides merged into its ``to_dict()`` and
     ``episodes = spec.episodes``, built by ``BPSConfig.from_dict``. "ddpg": the zoo settings
-    for the env (``DDPGConfig()`` for other ids) with the overrides.
+    for the env (``DDPGConfig()`` for other ids) with the overrides. "regression": the BPSConfig
+    as for "bps", its resolved dict with the study's settings under ``study`` (so that they
+    enter the config sha): ``trajectories`` and ``state_dims`` of the spec.
 
     Raises:
         ValueError: one line naming an unknown override key or a value of the wrong type.
     """
     where = f"experiment {spec.name!r}"
-    if spec.agent == "bps":
+    if spec.agent in ("bps", "regression"):
         try:
             from bayes_policy_search import thesis_config
         except ImportError:
@@ -61,6 +63,8 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: {_one_line(e)}") from None
         resolved = config.to_dict()
+        if spec.agent == "regression":
+            resolved["study"] = _study_settings(spec)
     else:
         from agents.ddpg import ZOO_CONFIGS, DDPGConfig
 
@@ -74,6 +78,36 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
     return config, _canonical(resolved)
 
 
+# ------------------------------------------------------------- agent "regression" (model checks)
+REGRESSION_TRAJECTORIES = 50
+"""Imagined trajectories of a "regression" experiment whose spec does not set them (thesis)."""
+
+
+def _study_settings(spec: ExperimentSpec) -> dict[str, Any]:
+    trajectories = spec.trajectories or REGRESSION_TRAJECTORIES
+    dims = None if spec.state_dims is None else list(spec.state_dims)
+    return {"trajectories": trajectories, "state_dims": dims}
+
+
+def _run_regression(spec: ExperimentSpec, seed: int, config: Any) -> dict[str, Any]:
+    """:func:`~bayes_policy_search.diagnostics.regression_study` of ``spec`` with ``seed``:
+    ``spec.episodes`` random training episodes, the held-out episode's seed derived from
+    ``seed``."""
+    from bayes_policy_search.diagnostics import regression_study
+
+    study = _study_settings(spec)
+    bps = {k: v for k, v in config.to_dict().items() if k != "env_id"}
+    return regression_study(
+        spec.env,
+        seed=seed,
+        train_episodes=spec.episodes,
+        trajectories=study["trajectories"],
+        state_dims=study["state_dims"],
+        config_overrides=bps,
+    )
+
+
+# ---------------------------------------------------------------------------------- one seed
 def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
     """Train one agent of ``spec`` with ``seed`` and return its result row.
 
@@ -93,6 +127,9 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
       ``eval/std_return``, ``rollout/imagined_return_H``, ``rollout/real_return_H`` and every
       numeric ``cmaes/*``, where present (DDPG: ``eval/*`` only at evaluation points);
       non-finite numbers are stored as null
+    - agent "regression" only: ``regression``, the dict of
+      :func:`~bayes_policy_search.diagnostics.regression_study` (its metrics and the arrays of
+      the figures); ``history`` is then []
     """
     import torch
 
@@ -100,10 +137,14 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
     commit, dirty = git_state()
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     t0 = time.perf_counter()
-    if spec.agent == "bps":
+    study: dict[str, Any] | None = None
+    if spec.agent == "regression":
+        study = _run_regression(spec, seed, config)
+        agent: Any = None
+    elif spec.agent == "bps":
         from agents.bps import BayesPolicySearchAgent
 
-        agent: Any = BayesPolicySearchAgent(spec.env, config, seed=seed)
+        agent = BayesPolicySearchAgent(spec.env, config, seed=seed)
         agent.learn()
     else:
         from agents.ddpg import DDPGAgent
@@ -111,7 +152,7 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
         agent = DDPGAgent(spec.env, config, seed=seed)
         agent.learn(episodes=spec.episodes)
     wall = time.perf_counter() - t0
-    return {
+    row = {
         "schema": ROW_SCHEMA,
         "experiment": spec.name,
         "agent": spec.agent,
@@ -127,8 +168,11 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
         "torch_threads": torch.get_num_threads(),
         "started": started,
         "wall_s": wall,
-        "history": episode_records(agent.history),
+        "history": [] if agent is None else episode_records(agent.history),
     }
+    if study is not None:
+        row["regression"] = study
+    return row
 
 
 def _matches(row: Mapping[str, Any], commit: str, sha: str) -> bool:

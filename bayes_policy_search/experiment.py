@@ -3,7 +3,7 @@
 An experiment is a small TOML file ``experiments/NAME.toml`` (the file's stem is its name)::
 
     description = "Thesis defaults on Pendulum."
-    agent = "bps"                 # "bps" or "ddpg"
+    agent = "bps"                 # "bps", "ddpg" or "regression"
     env = "Pendulum-v1"           # gymnasium id
     seeds = [0, 1, 2]
     episodes = 10                 # real episodes per seed, the random ones included
@@ -19,6 +19,14 @@ An experiment is a small TOML file ``experiments/NAME.toml`` (the file's stem is
 The resolved config is the env's default (``thesis_config(env)`` for "bps", the
 rl-baselines3-zoo ``ZOO_CONFIGS[env]`` for "ddpg") with the overrides merged in key by key;
 an optional field is set to None by the string ``"none"`` (TOML has no null).
+
+Agent "regression" is no agent: the thesis's model checks (4.1.2, Figs 4.3-4.8 and 4.10-4.11,
+:func:`bayes_policy_search.diagnostics.regression_study`). ``episodes`` is the number of random
+training episodes, ``[overrides]`` go to the env's ``BPSConfig`` (``features``,
+``reward_features``, ``max_episode_steps``, ...), two keys of its own say what to imagine and
+keep: ``trajectories = 50`` (imagined trajectories) and ``state_dims = [26]`` (the state dims
+whose arrays the row keeps and the figures draw; default all); ``threshold``, ``reach_by`` and
+``stays_through`` do not apply.
 
 :func:`agents.runner.run_seed` trains one agent and returns its result row;
 :func:`agents.runner.run_experiment` runs the
@@ -73,7 +81,7 @@ __all__ = [
 ROW_SCHEMA = 1
 """Version of the row layout written by ``agents.runner.run_seed`` (a row's ``schema``)."""
 
-AGENTS = ("bps", "ddpg")
+AGENTS = ("bps", "ddpg", "regression")
 NONE_STRING = "none"
 """In ``[overrides]``, this string sets an optional (``X | None``) config field to None."""
 
@@ -92,6 +100,9 @@ _SPEC_KEYS = (
     "reach_by",
     "stays_through",
     "overrides",
+    # agent "regression" only
+    "trajectories",
+    "state_dims",
 )
 # history keys copied into a row's per-episode records (where present), besides cmaes/*
 _EPISODE_KEYS = (
@@ -136,14 +147,15 @@ class ExperimentSpec:
     name: str
     """the file's stem; letters, digits, ``_`` and ``-`` only (rows go to ``NAME.jsonl``)"""
     agent: str
-    """"bps" (:class:`agents.bps.BayesPolicySearchAgent`) or "ddpg" (:class:`agents.ddpg.
-    DDPGAgent`)"""
+    """"bps" (:class:`agents.bps.BayesPolicySearchAgent`), "ddpg" (:class:`agents.ddpg.
+    DDPGAgent`) or "regression" (the model checks of :mod:`bayes_policy_search.diagnostics`)"""
     env: str
     """gymnasium id"""
     seeds: tuple[int, ...]
     """agent seeds, one training run each"""
     episodes: int
-    """real episodes per run (for "bps" the random ones included)"""
+    """real episodes per run (for "bps" the random ones included; for "regression" the random
+    training episodes)"""
     description: str = ""
     threshold: float | None = None
     """target evaluation mean return (None: no target)"""
@@ -153,6 +165,10 @@ class ExperimentSpec:
     """and held through this episode (None: ``episodes``)"""
     overrides: dict[str, Any] = field(default_factory=dict)
     """changes to the env's default config; nested dicts for nested config dataclasses"""
+    trajectories: int | None = None
+    """agent "regression" only: imagined trajectories under the held-out actions (None: 50)"""
+    state_dims: tuple[int, ...] | None = None
+    """agent "regression" only: state dims whose arrays the row keeps (None: all)"""
 
     def __post_init__(self) -> None:
         where = f"experiment {self.name!r}"
@@ -175,6 +191,27 @@ class ExperimentSpec:
             raise ValueError(
                 f"{where}: episodes must be an integer >= 1, received {self.episodes!r}"
             )
+        if self.agent == "regression":
+            for key in ("threshold", "reach_by", "stays_through"):
+                if getattr(self, key) is not None:
+                    raise ValueError(f"{where}: {key} does not apply to agent 'regression'")
+            if self.trajectories is not None and not (
+                _is_int(self.trajectories) and self.trajectories >= 2
+            ):
+                raise ValueError(
+                    f"{where}: trajectories must be an integer >= 2, received "
+                    f"{self.trajectories!r}"
+                )
+            dims = self.state_dims
+            if dims is not None and not (dims and all(_is_int(i) and i >= 0 for i in dims)):
+                raise ValueError(
+                    f"{where}: state_dims must be a non-empty list of integers >= 0, "
+                    f"received {list(dims)!r}"
+                )
+        else:
+            for key in ("trajectories", "state_dims"):
+                if getattr(self, key) is not None:
+                    raise ValueError(f"{where}: {key} applies only to agent 'regression'")
         if self.threshold is not None and not (
             _is_number(self.threshold) and math.isfinite(self.threshold)
         ):
@@ -220,6 +257,11 @@ class ExperimentSpec:
         """The spec as plain JSON types (seeds as a list)."""
         d = dataclasses.asdict(self)
         d["seeds"] = list(self.seeds)
+        for key in ("trajectories", "state_dims"):  # agent "regression" only
+            if d[key] is None:
+                del d[key]
+        if self.state_dims is not None:
+            d["state_dims"] = list(self.state_dims)
         return d
 
     @classmethod
@@ -253,6 +295,8 @@ class ExperimentSpec:
             "reach_by": (int,),
             "stays_through": (int,),
             "overrides": (dict,),
+            "trajectories": (int,),
+            "state_dims": (list,),
         }
         for key, allowed in types_.items():
             value = d.get(key)
@@ -271,6 +315,8 @@ class ExperimentSpec:
                 reach_by=d.get("reach_by"),
                 stays_through=d.get("stays_through"),
                 overrides=dict(d.get("overrides") or {}),
+                trajectories=d.get("trajectories"),
+                state_dims=None if d.get("state_dims") is None else tuple(d["state_dims"]),
             )
         except ValueError as e:
             raise ValueError(f"{where}: {str(e).split(': ', 1)[-1]}") from None

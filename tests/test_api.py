@@ -204,3 +204,28 @@ def test_user_module_policy_learns_a_custom_task():
 def test_gymnasium_make_kwargs_task_runs():
     task = Task.from_env(gymnasium.make("Pendulum-v1", g=12.0))
     assert task.make_kwargs["g"] == 12.0 and task.make_env().unwrapped.g == 12.0
+
+
+def test_readme_library_example_runs_and_learns(tmp_path, monkeypatch):
+    """The README's library example, executed as written (in a scratch directory)."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = text.split("<!-- example:library -->")[1].split("<!-- /example:library -->")[0]
+    code = block.split("```python")[1].split("```")[0]
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {"__name__": "readme_example"}
+    exec(compile(code, "README.md", "exec"), namespace)
+    agent = namespace["agent"]
+    assert isinstance(agent.policy, ModulePolicy) and agent.config.reward == "known"
+    assert agent.config.imagined_termination is True
+    assert (tmp_path / "point_mass.pt").is_file()
+
+    class Zero:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros(1, np.float32), None
+
+    from bayes_policy_search.evaluation import evaluate
+
+    do_nothing = evaluate(Zero(), namespace["PointMass"](), episodes=4).mean
+    assert agent.history[-1]["eval/mean_return"] > do_nothing + 1.0
