@@ -34,9 +34,10 @@ from bayes_policy_search.evaluation import Episode, evaluate, run_episode
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.optim.cmaes import CMAESTrainer
 from bayes_policy_search.policy import MLPPolicy, PopulationPolicy, as_population_policy
+from bayes_policy_search.resources import check_memory
 from bayes_policy_search.search import PolicySearch
 from bayes_policy_search.seeding import Seeds
-from bayes_policy_search.tasks import Task, resolve_config, resolve_task
+from bayes_policy_search.tasks import Task, check_task_functions, resolve_config, resolve_task
 from bayes_policy_search.validation import as_array, as_device, as_int
 from bayes_policy_search.world_model import WorldModel
 
@@ -104,8 +105,10 @@ class BayesPolicySearchAgent:
         self.task, self.env = resolve_task(env, user)
         S, A = check_env_spaces(self.env)
         self.state_dim, self.action_dim = S, A
+        check_task_functions(self.task, S, A)
         self.config = c = resolve_config(config, self.task)
         self.seeds, self.device = Seeds(seed), as_device(device)
+        check_memory(c, S)
         self.seed, self.callback = self.seeds.seed, callback
         space = self.env.observation_space
         low = torch.as_tensor(np.asarray(space.low, np.float64))
@@ -144,6 +147,8 @@ class BayesPolicySearchAgent:
         """Run real episodes until ``episodes`` (default ``config.episodes``) have run in
         total, the random ones included; with ``checkpoint_dir`` save after every episode."""
         total = self.config.episodes if episodes is None else as_int("episodes", episodes, low=1)
+        if checkpoint_dir is not None and self.num_episodes == 0:
+            self.checkpoint(checkpoint_dir)  # the first (random) episode is resumable too
         while self.num_episodes < total:
             if self.num_episodes < self.config.random_episodes:
                 self._random_episode()

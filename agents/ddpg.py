@@ -22,10 +22,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
 from bayes_policy_search.envs import check_env_spaces
+from bayes_policy_search.envs.wrappers import FiniteCheckWrapper
 from bayes_policy_search.evaluation import evaluate
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.tasks import Task, resolve_task
-from bayes_policy_search.validation import as_device
+from bayes_policy_search.validation import as_device, as_int, check_fields
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,7 @@ class DDPGConfig:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        check_fields(self)  # types: ints are ints, floats finite
         if self.noise_type not in ("normal", "ornstein-uhlenbeck"):
             raise ValueError(
                 f"noise_type must be normal or ornstein-uhlenbeck, received {self.noise_type!r}"
@@ -153,9 +155,10 @@ class DDPGAgent:
             noise = NormalActionNoise(np.zeros(A), c.noise_std * np.ones(A))
         else:
             noise = OrnsteinUhlenbeckActionNoise(np.zeros(A), c.noise_std * np.ones(A))
+        self._train_env = FiniteCheckWrapper(self.env)  # NaN from the env: a clear error
         self.model = DDPG(
             "MlpPolicy",
-            self.env,
+            self._train_env,
             learning_rate=c.learning_rate,
             buffer_size=c.buffer_size,
             learning_starts=c.learning_starts,
@@ -180,8 +183,8 @@ class DDPGAgent:
     def learn(self, episodes: int | None = None, total_timesteps: int | None = None) -> DDPGAgent:
         """Train until ``episodes`` training episodes in total (or ``total_timesteps`` more env
         steps; default: the zoo budget)."""
-        if episodes is not None and episodes < 1:
-            raise ValueError(f"episodes must be >= 1, received {episodes}")
+        if episodes is not None:
+            episodes = as_int("episodes", episodes, low=1)
         budget = total_timesteps or self.config.n_timesteps
         if budget < 1:
             raise ValueError(f"total_timesteps must be >= 1, received {budget}")
@@ -225,6 +228,6 @@ class DDPGAgent:
         meta = json.loads(meta_path.read_text())
         agent = cls(env if env is not None else meta["env_id"], seed=meta["seed"], **kwargs)
         with open(path, "rb") as f:
-            agent.model = DDPG.load(f, env=agent.env, device=agent.model.device)
+            agent.model = DDPG.load(f, env=agent._train_env, device=agent.model.device)
         agent.num_episodes, agent.env_steps = meta["num_episodes"], meta["env_steps"]
         return agent

@@ -1,8 +1,17 @@
-"""Saving, loading and checkpointing agents: plain tensors and dicts only, read back with
-``torch.load(weights_only=True)``, so no code in a file can run."""
+"""Saving, loading and checkpointing agents.
+
+File layout: a magic line, the sha256 of the payload, then the payload, a ``torch.save`` of
+plain tensors and dicts only, read back with ``torch.load(weights_only=True)`` (no code in a
+file can run). The checksum catches truncated and corrupted files before torch sees them; the
+payload records what it belongs to (agent kind, env id and spaces, config hash, library
+version, episode count), and loading checks all of it.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -13,7 +22,8 @@ import torch
 from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.logger import Logger
 
-CHECKPOINT_FORMAT = "bayes-policy-search/agent/2"
+CHECKPOINT_FORMAT = "bayes-policy-search/agent/3"
+MAGIC = b"bayes-policy-search checkpoint v3\n"
 CHECKPOINT_NAME = "checkpoint.pt"
 PREVIOUS_CHECKPOINT_NAME = "checkpoint.prev.pt"
 
@@ -36,22 +46,51 @@ def set_rng_state(rng: np.random.RandomState, d: dict[str, Any]) -> None:
     )
 
 
-def atomic_torch_save(state: Any, path: Path) -> None:
-    """``torch.save`` to a temporary file, fsync, then rename over ``path``."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
+def config_hash(config: Any) -> str:
+    """12 hex digits of the sha256 of a config's canonical JSON."""
+    blob = json.dumps(config.to_dict(), sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def _write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` and fsync it."""
+    with open(path, "wb") as f:
+        f.write(data)
         f.flush()
         os.fsync(f.fileno())
+
+
+def atomic_save(state: Any, path: Path) -> None:
+    """The checksummed file of ``state`` written to a temporary file, fsynced, then renamed
+    over ``path`` (a kill at any point leaves the old file or the new one, never half)."""
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    payload = buf.getvalue()
+    tmp = path.with_name(path.name + ".tmp")
+    _write(tmp, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
     os.replace(tmp, path)
+    try:  # the rename itself on disk
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
 
 
 def save_agent(agent: Any, path: Path) -> None:
     """Write a :class:`~agents.bps.BayesPolicySearchAgent` to ``path``."""
     policy = agent.policy
+    import bayes_policy_search
+
     state = {
         "format": CHECKPOINT_FORMAT,
+        "agent": type(agent).__name__,
+        "library_version": bayes_policy_search.__version__,
         "env_id": agent.task.env_id,
+        "spaces": [agent.state_dim, agent.action_dim],
+        "config_hash": config_hash(agent.config),
         "seed": agent.seed,
         "config": agent.config.to_dict(),
         "num_episodes": agent.num_episodes,
@@ -66,20 +105,24 @@ def save_agent(agent: Any, path: Path) -> None:
         "action_rng": rng_state(agent.action_rng),
         "history": agent.history,
     }
-    atomic_torch_save(state, path)
+    atomic_save(state, path)
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
     """The state dict in ``path``; ValueError for a corrupt, unsafe or foreign file."""
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
+    data = path.read_bytes()
+    if not data.startswith(MAGIC):
+        raise ValueError(f"{path} is not a bayes-policy-search checkpoint (no header)")
+    digest, _, payload = data[len(MAGIC) :].partition(b"\n")
+    if hashlib.sha256(payload).hexdigest().encode() != digest:
+        raise ValueError(f"{path} is corrupt or truncated (checksum mismatch)")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt/unsafe files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ValueError(
-            f"{path} is not a readable checkpoint (corrupt, truncated or unsafe): {first}"
-        ) from None
+        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+    except Exception as exc:  # a payload that would run code, or another torch error
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ValueError(f"{path} holds objects that cannot be loaded safely: {first}") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(
             f"{path} is not a bayes-policy-search agent checkpoint of format {CHECKPOINT_FORMAT}"
@@ -90,6 +133,8 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
 def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
     """Rebuild an agent saved by :func:`save_agent`."""
     state = read_checkpoint(path)
+    if state.get("agent") != cls.__name__:
+        raise ValueError(f"{path} is a {state.get('agent')} checkpoint, not {cls.__name__}")
     try:
         config = BPSConfig.from_dict(state["config"])
         agent = cls(
@@ -111,6 +156,13 @@ def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
             f"{path} does not match the agent it describes: {type(exc).__name__}: "
             f"{(str(exc).splitlines() or [''])[0]}"
         ) from None
+    if [agent.state_dim, agent.action_dim] != list(state["spaces"]):
+        raise ValueError(
+            f"{path} is for (S, A) = {tuple(state['spaces'])}, the env has "
+            f"{(agent.state_dim, agent.action_dim)}"
+        )
+    if config_hash(agent.config) != state["config_hash"]:
+        raise ValueError(f"{path}: its config does not match its config hash")
     if agent.num_episodes != agent.world.num_episodes:
         raise ValueError(
             f"{path}: num_episodes {agent.num_episodes} disagrees with the "

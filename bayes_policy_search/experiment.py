@@ -199,8 +199,7 @@ class ExperimentSpec:
                 _is_int(self.trajectories) and self.trajectories >= 2
             ):
                 raise ValueError(
-                    f"{where}: trajectories must be an integer >= 2, received "
-                    f"{self.trajectories!r}"
+                    f"{where}: trajectories must be an integer >= 2, received {self.trajectories!r}"
                 )
             dims = self.state_dims
             if dims is not None and not (dims and all(_is_int(i) and i >= 0 for i in dims)):

@@ -239,6 +239,12 @@ class RolloutEngine:
                 e = self.embedding(beliefs).reshape(C, P, -1).to(pdtype)
             a = self.policy.population_forward(thetas, s.reshape(C, P, -1).to(pdtype), e)
             a = a.reshape(B, -1).to(torch.float64)
+            if not torch.isfinite(a).all():
+                raise ValueError(
+                    f"the policy returned non-finite actions at imagined step {t} (of "
+                    f"{int((~torch.isfinite(a)).any(-1).sum())} of {B} particles); check its "
+                    f"forward"
+                )
             x = torch.cat([s, a], dim=-1)
             # dynamics: predict, sample s' from the predictive, BayesUpdate (thesis eq. 3.3)
             pred = dyn.predict(dyn.features(x))
@@ -256,6 +262,12 @@ class RolloutEngine:
                 r = self.reward_model.outputs(xr, self.reward_model.ungrouped(y_r)).squeeze(-1)
             else:
                 r = self.reward_fn(s, a, s_next)
+                if not torch.isfinite(r).all():
+                    i = int((~torch.isfinite(r)).nonzero()[0, 0])
+                    raise ValueError(
+                        f"reward_fn returned {float(r[i])} at imagined step {t} for s = "
+                        f"{s[i].tolist()}, a = {a[i].tolist()}; it must be finite"
+                    )
             if alive is not None:  # no reward after the step that ended the episode
                 r = r * alive
                 alive = alive * ~self.terminal_fn(s, a, s_next)

@@ -36,7 +36,15 @@ RewardFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 TerminalFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 StartStateFn = Callable[..., Tensor]
 
-__all__ = ["THESIS_TASKS", "Task", "get_task", "resolve_config", "resolve_task", "thesis_config"]
+__all__ = [
+    "THESIS_TASKS",
+    "Task",
+    "check_task_functions",
+    "get_task",
+    "resolve_config",
+    "resolve_task",
+    "thesis_config",
+]
 
 
 def _frozen(d: Mapping[str, Any] | None) -> Mapping[str, Any]:
@@ -372,3 +380,39 @@ def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
     return config.replace(
         env_id=task.env_id, reward=reward, imagined_termination=term, reward_inputs=inputs
     )
+
+
+def check_task_functions(task: Task, state_dim: int, action_dim: int) -> None:
+    """Call the task's functions once on a small batch and check what they return (shape,
+    dtype, finiteness): a one-line ValueError naming the function, before any work."""
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    s = 0.1 * torch.randn(2, state_dim, generator=gen, dtype=torch.float64)
+    a = 0.1 * torch.randn(2, action_dim, generator=gen, dtype=torch.float64)
+    s2 = s + 0.01
+    for name in ("reward_fn", "terminal_fn"):
+        fn = getattr(task, name)
+        if fn is None:
+            continue
+        try:
+            out = torch.as_tensor(fn(s, a, s2))
+        except Exception as exc:
+            raise ValueError(
+                f"{name}(s (2, {state_dim}), a (2, {action_dim}), s_next (2, {state_dim})) "
+                f"failed: {type(exc).__name__}: {exc}"
+            ) from None
+        if out.shape != (2,):
+            raise ValueError(
+                f"{name} must return shape (...,) for inputs (..., S): for a batch of 2 it "
+                f"returned shape {tuple(out.shape)}"
+            )
+        if name == "reward_fn" and not torch.isfinite(out.to(torch.float64)).all():
+            raise ValueError(f"reward_fn returned non-finite rewards {out.tolist()}")
+    if task.start_state_fn is not None:
+        out = torch.as_tensor(task.start_state_fn(3, torch.Generator().manual_seed(0)))
+        if out.shape != (3, state_dim) or not torch.isfinite(out).all():
+            raise ValueError(
+                f"start_state_fn(3, generator) must return finite (3, {state_dim}) states, "
+                f"returned shape {tuple(out.shape)}"
+            )

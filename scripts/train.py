@@ -11,9 +11,13 @@ is reloaded and evaluated once at the end to prove the checkpoint.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import json
 import os
+import re
+import shutil
 import signal
 import sys
 import time
@@ -26,6 +30,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from agents import persistence
 from agents.bps import BayesPolicySearchAgent
 from bayes_policy_search import BPSConfig, thesis_config
 from bayes_policy_search.envs import make_env
@@ -87,10 +92,27 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
             default = default.replace(episodes=args.episodes)
         cls = BPSConfig
     prog = f"train.py --agent {args.agent} --env {args.env}"
-    config = tyro.cli(
-        cls, default=default, args=rest, prog=prog, config=(tyro.conf.AvoidSubcommands,)
-    )
+    if "--help" in rest or "-h" in rest:
+        tyro.cli(cls, default=default, args=rest, prog=prog, config=(tyro.conf.AvoidSubcommands,))
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured), contextlib.redirect_stdout(captured):
+            config = tyro.cli(
+                cls, default=default, args=rest, prog=prog, config=(tyro.conf.AvoidSubcommands,)
+            )
+    except SystemExit:
+        raise SystemExit(f"error: {_one_line(captured.getvalue())}") from None
     return args, config
+
+
+def _one_line(text: str) -> str:
+    """tyro's boxed error message as one line (box drawing and the help pointer dropped)."""
+    text = text.split("For full helptext")[0]
+    text = re.sub(r"[\u2500-\u257f|+]+|-{3,}", " ", text)
+    text = text.replace("Value error", "", 1) if "Error parsing" in text else text
+    text = re.sub(r"\s+", " ", text).strip()
+    text = text.replace("Unrecognized options Unrecognized options", "Unrecognized options")
+    return f"{text} (see {Path(__file__).name} --help)"
 
 
 def make_progress(quiet: bool, t0: float, generations: int | None = None):
@@ -162,6 +184,18 @@ def resume(args: argparse.Namespace, t0: float) -> int:
     run_dir = Path(args.resume)
     if run_dir.is_file():
         raise SystemExit(f"error: --resume takes the run directory, not a file: {run_dir.parent}")
+    config_file = run_dir / "config.json"
+    run_env = json.loads(config_file.read_text()).get("env_id") if config_file.is_file() else None
+    for name in (persistence.CHECKPOINT_NAME, persistence.PREVIOUS_CHECKPOINT_NAME):
+        try:
+            ckpt_env = persistence.read_checkpoint(run_dir / name)["env_id"]
+        except (ValueError, FileNotFoundError, KeyError):
+            continue
+        if run_env is not None and ckpt_env != run_env:
+            raise SystemExit(
+                f"error: {run_dir} is a run of {run_env}, but its {name} is of {ckpt_env}: "
+                f"not resuming"
+            )
     try:
         agent = BayesPolicySearchAgent.resume(
             run_dir, tensorboard_log=run_dir, callback=make_progress(args.quiet, t0)
@@ -178,9 +212,37 @@ def train_and_finish(agent, run_dir: Path, t0: float, quiet: bool, episodes=None
     try:
         agent.learn(episodes, checkpoint_dir=run_dir)
     except KeyboardInterrupt:
-        print(f"interrupted; continue with --resume {run_dir}", file=sys.stderr)
+        script = Path(__file__).resolve()
+        print(
+            f"interrupted; continue with: {sys.executable} {script} --resume {run_dir}",
+            file=sys.stderr,
+        )
         return 130
     return finish(agent, run_dir, t0, quiet)
+
+
+def new_run_dir(logdir: Path, stem: str) -> Path:
+    """A fresh run directory under ``logdir`` (``stem``, or ``stem-1``, ... if taken)."""
+    if logdir.exists() and not logdir.is_dir():
+        raise SystemExit(f"error: --logdir {logdir} is a file, not a directory")
+    try:
+        logdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SystemExit(f"error: cannot create --logdir {logdir}: {exc.strerror}") from None
+    if not os.access(logdir, os.W_OK):
+        raise SystemExit(f"error: --logdir {logdir} is not writable; pick another with --logdir")
+    for k in range(10_000):
+        run_dir = logdir / (stem if k == 0 else f"{stem}-{k}")
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise SystemExit(
+                f"error: cannot create a run directory in {logdir}: {exc.strerror}"
+            ) from None
+    raise SystemExit(f"error: no free run directory name for {stem} in {logdir}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -199,8 +261,9 @@ def main(argv: list[str] | None = None) -> int:
         make_env(args.env).close()  # a clear error for a bad id before anything is written
     except (ValueError, ImportError) as exc:
         raise SystemExit(f"error: {exc}") from None
-    run_dir = Path(args.logdir) / f"{args.env}__{args.agent}__{args.seed}__{int(time.time())}"
-    run_dir.mkdir(parents=True, exist_ok=False)
+    run_dir = new_run_dir(
+        Path(args.logdir), f"{args.env}__{args.agent}__{args.seed}__{int(time.time())}"
+    )
     generations = getattr(getattr(config, "cmaes", None), "generations", None)
     progress = make_progress(args.quiet, t0, generations)
     try:
@@ -216,7 +279,8 @@ def main(argv: list[str] | None = None) -> int:
                 args.env, config, seed=args.seed, device=args.device, tensorboard_log=run_dir,
                 callback=progress,
             )  # fmt: skip
-    except ValueError as exc:
+    except (ValueError, ImportError) as exc:
+        shutil.rmtree(run_dir, ignore_errors=True)  # nothing was trained: leave no orphan
         raise SystemExit(f"error: {exc}") from None
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(agent.config), indent=2))
     if not args.quiet:

@@ -159,7 +159,7 @@ def test_custom_env_with_and_without_reward_fn():
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     bad = tmp_path / "agent.pt"
     bad.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(ValueError, match="not a readable"):
+    with pytest.raises(ValueError, match="not a bayes-policy-search checkpoint"):
         BayesPolicySearchAgent.load(bad)
     with pytest.raises(FileNotFoundError):
         BayesPolicySearchAgent.load(tmp_path / "missing.pt")

@@ -147,7 +147,7 @@ def test_bad_input(fn, exc, fragment):
 def test_bad_files(tmp_path):
     bad = tmp_path / "x.pt"
     bad.write_bytes(b"\x00" * 50)
-    with pytest.raises(ValueError, match="not a readable"):
+    with pytest.raises(ValueError, match="not a bayes-policy-search checkpoint"):
         BayesPolicySearchAgent.load(bad)
     torch.save({"format": "something-else"}, bad)
     with pytest.raises(ValueError, match="not a bayes-policy-search"):

@@ -64,10 +64,19 @@ class _Evil:
 def test_checkpoint_that_would_run_code_is_refused(tmp_path, monkeypatch):
     marker = tmp_path / "pwned"
     monkeypatch.setenv("EVIL_MARKER", str(marker))
+    import hashlib
+
+    from agents import persistence
+
+    payload = pickle.dumps({"format": persistence.CHECKPOINT_FORMAT, "x": _Evil()})
     bad = tmp_path / "evil.pt"
-    with open(bad, "wb") as f:
-        pickle.dump({"format": "bayes-policy-search/agent/1", "x": _Evil()}, f)
-    with pytest.raises(ValueError, match="not a readable"):
+    bad.write_bytes(payload)  # a bare pickle: no header
+    with pytest.raises(ValueError, match="not a bayes-policy-search checkpoint"):
+        BayesPolicySearchAgent.load(bad)
+    # framed like a real checkpoint, with a valid checksum: torch's safe loader refuses it
+    digest = hashlib.sha256(payload).hexdigest().encode()
+    bad.write_bytes(persistence.MAGIC + digest + b"\n" + payload)
+    with pytest.raises(ValueError, match="cannot be loaded safely"):
         BayesPolicySearchAgent.load(bad)
     assert not marker.exists()
 
@@ -155,21 +164,19 @@ elif phase == "episode":  # mid real episode 3: after episode 2's 25-step evalua
         return orig_predict(*a, **k)
 
     agent.predict = predict
-elif phase == "write":  # half-way through writing the third checkpoint
-    orig_save, saves = torch.save, [0]
+elif phase == "write":  # half-way through writing the fourth checkpoint (after episode 3)
+    orig_write, writes = persistence._write, [0]
 
-    def save(obj, f, *a, **k):
-        saves[0] += 1
-        if saves[0] == 3:
-            import io
-            buf = io.BytesIO()
-            orig_save(obj, buf)
-            f.write(buf.getvalue()[: len(buf.getvalue()) // 2])
-            f.flush()
+    def write(path, data):
+        writes[0] += 1
+        if writes[0] == 4:  # the checkpoints before episodes 1, 2 and 3 went through
+            with open(path, "wb") as f:
+                f.write(data[: len(data) // 2])
+                f.flush()
             die()
-        return orig_save(obj, f, *a, **k)
+        return orig_write(path, data)
 
-    persistence.torch.save = save
+    persistence._write = write
 agent.learn(checkpoint_dir=directory)
 """
 

@@ -122,7 +122,11 @@ def make_env(env_id: str, **kwargs: Any) -> gymnasium.Env:
     ValueError for an unknown id (with close matches), non-Box or non-1-D spaces.
     """
     name = resolve_id(env_id)
-    env = gymnasium.make(name, **kwargs)
+    try:
+        env = gymnasium.make(name, **kwargs)
+    except gymnasium.error.DependencyNotInstalled as exc:
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise ImportError(f"{env_id} needs a package that is not installed: {first}") from None
     try:
         check_env_spaces(env)
     except ValueError:

@@ -53,3 +53,32 @@ class ShapedRewardWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorAr
             )
         self._last_obs = s_next
         return obs, float(shaped), terminated, truncated, {**info, "original_reward": reward}
+
+
+class FiniteCheckWrapper(gymnasium.Wrapper):
+    """Raise a clear ValueError when the env returns a non-finite observation or reward,
+    instead of letting a learner train on it (used around DDPG's training env)."""
+
+    def __init__(self, env: gymnasium.Env) -> None:
+        super().__init__(env)
+        self._t = 0
+
+    def _check(self, what: str, value: Any) -> None:
+        if not np.all(np.isfinite(np.asarray(value, dtype=np.float64))):
+            raise ValueError(
+                f"the env returned a non-finite {what} at step {self._t} ({value!r}); fix the "
+                f"env or wrap it to clip/replace such values"
+            )
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._t = 0
+        self._check("observation", obs)
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._t += 1
+        self._check("observation", obs)
+        self._check("reward", reward)
+        return obs, reward, terminated, truncated, info

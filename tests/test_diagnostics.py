@@ -1,0 +1,147 @@
+"""The model checks (bayes_policy_search.diagnostics), their runner kind and report figures."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agents.runner import resolve_config, run_seed
+from bayes_policy_search.diagnostics import coverage, regression_study, trajectory_calibration
+from bayes_policy_search.experiment import ExperimentSpec
+from bayes_policy_search.report import markdown_sections, write_figures
+
+TINY = {"max_episode_steps": 30, "fit_iterations": 5}
+
+
+def test_regression_study_keys_and_shapes():
+    out = regression_study(
+        "Pendulum-v1",
+        seed=0,
+        train_episodes=1,
+        features=10,
+        reward_features=10,
+        trajectories=3,
+        state_dims=[0, 2],
+        config_overrides=TINY,
+    )
+    assert json.loads(json.dumps(out)) == out  # plain JSON
+    assert out["train_points"] == 30 and out["steps"] == 30 and out["features"] == 10
+    assert out["state_dim"] == 3 and out["state_dims"] == [0, 2]
+    assert out["state_names"] == ["cos(theta)", "theta dot"] and out["reward"] == "learned"
+    T, k, P, S = 30, 2, 3, 3
+    shapes = {
+        "true_next": (T, k),
+        "pred_mean": (T, k),
+        "pred_std": (T, k),
+        "reward": (T,),
+        "reward_mean": (T,),
+        "reward_std": (T,),
+        "real": (T + 1, k),
+        "imagined": (P, T + 1, k),
+    }
+    assert {key: np.shape(out["arrays"][key]) for key in shapes} == shapes
+    arr = {key: np.asarray(v, dtype=float) for key, v in out["arrays"].items()}
+    assert np.all(arr["pred_std"] > 0) and np.all(arr["reward_std"] > 0)
+    np.testing.assert_allclose(arr["imagined"][:, 0], np.broadcast_to(arr["real"][0], (P, k)))
+    m = out["metrics"]
+    for block, n in (("one_step", S), ("multi_step", S), ("reward", 1)):
+        assert set(m[block]) == {"rmse", "coverage_1sd", "coverage_2sd", "mean_sd"}
+        assert all(len(v) == n for v in m[block].values())
+        c1, c2 = np.asarray(m[block]["coverage_1sd"]), np.asarray(m[block]["coverage_2sd"])
+        assert np.all((0 <= c1) & (c1 <= c2) & (c2 <= 1))
+    # the stored arrays give back the stored one-step RMSE (up to the 5-digit rounding)
+    rmse = np.sqrt(np.mean((arr["true_next"] - arr["pred_mean"]) ** 2, 0))
+    np.testing.assert_allclose(rmse, np.asarray(m["one_step"]["rmse"])[[0, 2]], rtol=1e-3)
+    assert "goal_reward" not in m
+    with pytest.raises(ValueError, match="state_dims"):
+        regression_study("Pendulum-v1", train_episodes=1, state_dims=[3], config_overrides=TINY)
+
+
+def test_coverage_equals_a_loop():
+    rng = np.random.default_rng(0)
+    y, mean = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    sd = rng.uniform(0.1, 2.0, size=(50, 3))
+    slow = np.zeros((2, 3))
+    for j, k in enumerate((1.0, 2.0)):
+        for o in range(3):
+            slow[j, o] = sum(abs(y[t, o] - mean[t, o]) <= k * sd[t, o] for t in range(50)) / 50
+    np.testing.assert_allclose(coverage(y, mean, sd), slow)
+    assert coverage(y[:, 0], mean[:, 0], sd[:, 0]).shape == (2,)
+    with pytest.raises(ValueError, match="share one shape"):
+        coverage(y, mean[:, :2], sd)
+
+
+def test_calibration_of_a_perfectly_specified_toy():
+    """Targets drawn from the predictive itself: about 0.683 and 0.954 inside 1 and 2 sd;
+    a predictive twice too narrow covers much less. The same for trajectories: the real one
+    is one more draw of the process the imagined ones sample."""
+    rng = np.random.default_rng(1)
+    T, S = 20_000, 2
+    mean = rng.normal(size=(T, S))
+    sd = rng.uniform(0.5, 2.0, size=(T, S))
+    y = mean + sd * rng.normal(size=(T, S))
+    cov = coverage(y, mean, sd)
+    np.testing.assert_allclose(cov[0], 0.6827, atol=0.012)
+    np.testing.assert_allclose(cov[1], 0.9545, atol=0.006)
+    assert np.all(coverage(y, mean, sd / 2)[0] < 0.45)
+
+    T, P = 2000, 400
+    mu = np.cumsum(rng.normal(size=(T + 1, S)), 0)
+    scale = rng.uniform(0.5, 2.0, size=(T + 1, S))
+    imagined = mu + scale * rng.normal(size=(P, T + 1, S))
+    real = mu + scale * rng.normal(size=(T + 1, S))
+    cal = trajectory_calibration(real, imagined)
+    np.testing.assert_allclose(cal["coverage_1sd"], 0.6827, atol=0.035)
+    np.testing.assert_allclose(cal["coverage_2sd"], 0.9545, atol=0.02)
+    np.testing.assert_allclose(cal["mean_sd"], scale[1:].mean(0), rtol=0.02)
+
+
+def _spec(**kw) -> ExperimentSpec:
+    d = {"agent": "regression", "env": "MountainCarContinuous-v0", "seeds": [0], "episodes": 1}
+    d.update(kw)
+    return ExperimentSpec.from_dict(d, name="tiny_regression")
+
+
+def test_spec_checks_of_the_regression_kind():
+    spec = _spec(trajectories=3, state_dims=[1])
+    assert spec.to_dict()["state_dims"] == [1]
+    _, resolved = resolve_config(spec)
+    assert resolved["study"] == {"trajectories": 3, "state_dims": [1]}
+    for bad, message in (
+        ({"threshold": 1.0}, "does not apply"),
+        ({"trajectories": 1}, "trajectories must be an integer >= 2"),
+        ({"state_dims": []}, "state_dims must be"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            _spec(**bad)
+    with pytest.raises(ValueError, match="applies only to agent 'regression'"):
+        _spec(agent="bps", trajectories=3)
+    bps = _spec(agent="bps")
+    assert "trajectories" not in bps.to_dict() and "state_dims" not in bps.to_dict()
+
+
+def test_runner_row_and_report_figures(tmp_path):
+    spec = _spec(
+        trajectories=3,
+        overrides={**TINY, "features": 10, "reward_features": 10},
+    )
+    row = run_seed(spec, 0)
+    assert row["agent"] == "regression" and row["history"] == []
+    assert row["regression"]["trajectories"] == 3 and row["config"]["study"]["trajectories"] == 3
+    goal = row["regression"]["metrics"]["goal_reward"]
+    assert goal["points"] == 36 and len(goal["slice"]["sd"]) == 91
+    assert goal["true"][2] > 99  # states past the goal pay 100 (less the action cost)
+    row = json.loads(json.dumps(row))
+    by_name = {spec.name: [row]}
+    sections = markdown_sections(by_name)
+    assert "RMSE 1-step" in sections[spec.name] and "at the goal" in sections[spec.name]
+    assert spec.name not in sections["summary"]
+    paths = write_figures(by_name, tmp_path)
+    names = sorted(p.name for p in paths)
+    assert names == [
+        f"fig_{spec.name}_{kind}.png"
+        for kind in ("one_step", "reward", "reward_goal", "trajectories")
+    ]
+    assert all(p.stat().st_size > 1000 for p in paths)

@@ -1,0 +1,117 @@
+"""The common CLI mistakes: a one-line error, and nothing left behind or lost."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN = [sys.executable, str(ROOT / "scripts" / "train.py")]
+TINY = ["--episodes", "1"]  # every case fails before any training
+
+
+def _run(args, timeout=120):
+    return subprocess.run(
+        [*TRAIN, *args, "--quiet"], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def _error_line(proc) -> str:
+    assert proc.returncode != 0, proc.stdout
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr  # one line, no traceback
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["--env", "Pendulum-v9"], "Pendulum-v1"),
+        (["--env", "CartPole-v1"], "continuous actions"),
+        (["--horizon", "1000000000"], "GiB"),
+        (["--device", "nonsense"], "unknown device"),
+        (["--device", "meta"], "not supported"),
+        (["--agent", "ddpg", "--device", "nonsense"], "unknown device"),
+        (["--seed", "-3"], "seed must be an integer >= 0"),
+        (["--reward-prior-check", "0", "--env", "MountainCarContinuous-v0"], "reward_prior_check"),
+        (["--agent", "ddpg", "--horizon", "3"], "Unrecognized options: --horizon"),
+        (["--shared-covariance", "no"], "Unrecognized options: no"),
+    ],
+)
+def test_bad_flags_give_one_line_and_leave_no_run_dir(tmp_path, args, fragment):
+    proc = _run([*TINY, "--logdir", str(tmp_path / "runs"), *args])
+    assert fragment in _error_line(proc)
+    runs = tmp_path / "runs"
+    assert not runs.exists() or list(runs.iterdir()) == []  # no orphan run dir
+
+
+def test_logdir_that_is_a_file(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("keep me")
+    assert "is a file, not a directory" in _error_line(_run([*TINY, "--logdir", str(f)]))
+    assert f.read_text() == "keep me"
+
+
+def test_logdir_under_proc(tmp_path):
+    assert "cannot create --logdir" in _error_line(_run([*TINY, "--logdir", "/proc/bps-runs"]))
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_logdir_read_only(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    assert "not writable" in _error_line(_run([*TINY, "--logdir", str(ro)]))
+
+
+def test_resume_refuses_other_flags_and_files(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    line = _error_line(_run(["--resume", str(run), "--env", "X", "--horizon", "5"]))
+    assert "cannot change it" in line
+    (run / "checkpoint.pt").write_bytes(b"x")
+    assert "not a file" in _error_line(_run(["--resume", str(run / "checkpoint.pt")]))
+    assert "cannot resume" in _error_line(_run(["--resume", str(run)]))
+
+
+def test_two_runs_in_the_same_second_get_their_own_dirs(tmp_path):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import importlib
+
+        train = importlib.import_module("train")
+    finally:
+        sys.path.pop(0)
+    a = train.new_run_dir(tmp_path, "Pendulum-v1__bps__0__123")
+    b = train.new_run_dir(tmp_path, "Pendulum-v1__bps__0__123")
+    assert a != b and a.is_dir() and b.is_dir()
+
+
+def test_sigterm_prints_a_resume_command_that_works(tmp_path):
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [*TRAIN, "--episodes", "2", "--horizon", "3", "--particles", "2", "--eval-episodes", "0",
+         "--restarts", "0",
+         "--cmaes.generations", "300", "--logdir", str(tmp_path), "--quiet"],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while time.time() < deadline:  # wait for the checkpoint after the random episode
+        dirs = list(tmp_path.iterdir())
+        if dirs and (dirs[0] / "checkpoint.prev.pt").exists():
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    command = err.strip().splitlines()[-1].split("continue with: ")[1].split()
+    resumed = subprocess.run([*command, "--quiet"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    (run_dir,) = list(tmp_path.iterdir())
+    assert (run_dir / "agent.pt").is_file()
