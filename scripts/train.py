@@ -38,7 +38,9 @@ from bayes_policy_search.evaluation import evaluate
 
 SCRIPT_FLAGS = """script flags (every other flag is a field of the agent's config, below):
   --env ID            gymnasium id (default Pendulum-v1)
-  --agent {bps,ddpg}  bps: Bayesian policy search (default); ddpg: the SB3 baseline
+  --agent {bps,ddpg,pilco,deep_pilco}
+                      bps: Bayesian policy search (default); ddpg: the SB3 baseline;
+                      pilco, deep_pilco: the thesis's 4.3 baselines
   --episodes N        real episodes in total, the random one included
   --seed N            the agent's seed (default 0)
   --logdir DIR        parent directory of run directories (default runs)
@@ -55,7 +57,7 @@ def script_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("-h", "--help", action="store_true")
     p.add_argument("--env", default="Pendulum-v1")
-    p.add_argument("--agent", choices=["bps", "ddpg"], default="bps")
+    p.add_argument("--agent", choices=["bps", "ddpg", "pilco", "deep_pilco"], default="bps")
     p.add_argument("--episodes", type=int)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--logdir", default="runs")
@@ -86,6 +88,13 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
 
         default: Any = ZOO_CONFIGS.get(args.env, DDPGConfig())
         cls: Any = DDPGConfig
+    elif args.agent in ("pilco", "deep_pilco"):
+        from agents.deep_pilco import DeepPILCOConfig, deep_pilco_config
+        from agents.pilco import PILCOConfig, pilco_config
+
+        pilco = args.agent == "pilco"
+        default = (pilco_config if pilco else deep_pilco_config)(args.env)
+        cls = PILCOConfig if pilco else DeepPILCOConfig
     else:
         default = thesis_config(args.env)
         if args.episodes is not None:
@@ -267,7 +276,15 @@ def main(argv: list[str] | None = None) -> int:
     generations = getattr(getattr(config, "cmaes", None), "generations", None)
     progress = make_progress(args.quiet, t0, generations)
     try:
-        if args.agent == "ddpg":
+        if args.agent in ("pilco", "deep_pilco"):
+            from agents.deep_pilco import DeepPILCOAgent
+            from agents.pilco import PILCOAgent
+
+            kind = PILCOAgent if args.agent == "pilco" else DeepPILCOAgent
+            agent = kind(
+                args.env, config, seed=args.seed, device=args.device, tensorboard_log=run_dir
+            )
+        elif args.agent == "ddpg":
             from agents.ddpg import DDPGAgent
 
             agent = DDPGAgent(
@@ -285,6 +302,15 @@ def main(argv: list[str] | None = None) -> int:
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(agent.config), indent=2))
     if not args.quiet:
         print(f"run dir {run_dir}", flush=True)
+    if args.agent in ("pilco", "deep_pilco"):
+        agent.learn(args.episodes)
+        path = run_dir / "agent.pt"
+        agent.save(path)
+        reloaded = type(agent).load(path)
+        res = evaluate(reloaded, reloaded.eval_env, episodes=max(1, config.eval_episodes))
+        if not args.quiet:
+            print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
+        return 0
     if args.agent == "ddpg":
         agent.learn(episodes=args.episodes)
         path = run_dir / "agent.zip"

@@ -530,3 +530,19 @@ def test_train_script_flags_are_the_config_fields():
         train.parse_args([*mc, "--reward-prior-check", "0"])  # the config's own check
     with pytest.raises(SystemExit):
         train.parse_args(["--shared-covariance", "no"])  # no string booleans
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--agent", "pilco", "--policy-iterations", "2", "--gp-iterations", "2"],
+        ["--agent", "deep_pilco", "--model-steps", "5", "--policy-steps", "2"],
+    ],
+)
+def test_train_script_runs_the_pilco_baselines(tmp_path, flags):
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *flags, "--episodes", "2",
+           "--horizon", "5", "--eval-episodes", "1", "--logdir", str(tmp_path), "--quiet"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (run_dir,) = list(tmp_path.iterdir())
+    assert (run_dir / "agent.pt").is_file() and (run_dir / "config.json").is_file()

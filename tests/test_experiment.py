@@ -273,3 +273,13 @@ def test_ray_backend(tmp_path):
         ray.shutdown()
     assert [r["seed"] for r in rows] == [1] and rows[0]["torch_threads"] == 1
     assert read_rows(tmp_path / "smoke.jsonl") == rows
+
+
+def test_readme_and_results_tables_equal_what_the_rows_generate():
+    """The generated regions of README.md and docs/results.md cannot drift from results/."""
+    by_name, _ = collect_rows(ROOT / "results")
+    sections = markdown_sections(by_name, EXPERIMENTS)
+    for md in (ROOT / "README.md", ROOT / "docs" / "results.md"):
+        text = md.read_text()
+        assert "<!-- report:" in text, md
+        assert stale_regions(text, sections, str(md)) == [], f"run scripts/report.py --write {md}"

@@ -1,0 +1,366 @@
+"""PILCO: moment matching against Monte Carlo, the controller and cost, and the agent surface."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+import agents.pilco as pilco_module
+from agents.pilco import PILCOAgent, PILCOConfig, pilco_config
+from agents.pilco_control import (
+    RBFController,
+    expected_saturating_cost,
+    saturating_cost,
+    sin_squash_moments,
+)
+from agents.pilco_gp import (
+    SEGaussianProcess,
+    _WeightedExpSum,
+    fit_se_hyperparameters,
+    se_moment_match,
+    select_subset,
+)
+
+F64 = torch.float64
+MC = 100_000
+TOL_SE = 5.0  # Monte Carlo standard errors
+
+
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _random_gaussian(E: int, g: torch.Generator, scale: float = 0.4) -> tuple[torch.Tensor, ...]:
+    m = 0.3 * torch.randn(1, E, generator=g, dtype=F64)
+    A = scale * torch.randn(E, E, generator=g, dtype=F64)
+    return m, (A @ A.T + 0.02 * torch.eye(E, dtype=F64))[None]
+
+
+def _draws(m: torch.Tensor, S: torch.Tensor, n: int, g: torch.Generator) -> torch.Tensor:
+    L = torch.linalg.cholesky(S[0])
+    return m + torch.randn(n, m.shape[-1], generator=g, dtype=F64) @ L.T
+
+
+def _assert_mc(exact: torch.Tensor, samples: torch.Tensor, what: str, atol: float = 1e-6) -> None:
+    """``exact`` vs the mean over axis 0 of ``samples``, within TOL_SE standard errors."""
+    est = samples.mean(0)
+    se = samples.std(0) / np.sqrt(samples.shape[0])
+    err = (exact - est).abs()
+    assert torch.all(err <= TOL_SE * se + atol), f"{what}: exact {exact}, MC {est}, se {se}"
+
+
+def _random_gp(g: torch.Generator, N: int = 25, E: int = 3, O: int = 2) -> SEGaussianProcess:
+    X = torch.randn(N, E, generator=g, dtype=F64)
+    Y = torch.randn(N, O, generator=g, dtype=F64)
+    log_ls = torch.log(0.6 + torch.rand(O, E, generator=g, dtype=F64))
+    log_sf = torch.log(0.5 + torch.rand(O, generator=g, dtype=F64))
+    log_sn = torch.log(0.05 + 0.1 * torch.rand(O, generator=g, dtype=F64))
+    return SEGaussianProcess(X, Y, log_ls, log_sf, log_sn)
+
+
+# --------------------------------------------------------------------------- GP moment matching
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gp_moment_matching_equals_monte_carlo(seed):
+    g = _gen(seed)
+    gp = _random_gp(g)
+    m, S = _random_gaussian(3, g)
+    mean, cov, io = gp.moment_match(m, S)
+    x = _draws(m, S, MC, g)
+    mu, var = gp.predict(x)  # (n, O): E[y | x], var[y | x]
+    # Rao-Blackwellised: E[y] = E[mu(x)], cov[y] = cov[mu(x)] + diag E[var(x)]
+    _assert_mc(mean[0], mu, "mean")
+    dmu, dx = mu - mu.mean(0), x - x.mean(0)
+    prod = dmu[:, :, None] * dmu[:, None, :] + torch.diag_embed(var)
+    _assert_mc(cov[0], prod, "covariance")
+    _assert_mc(io[0], dx[:, :, None] * dmu[:, None, :], "input-output covariance")
+
+
+def test_gp_moment_matching_at_a_point_is_the_prediction():
+    g = _gen(3)
+    gp = _random_gp(g)
+    m = torch.randn(2, 3, generator=g, dtype=F64)
+    mean, cov, io = gp.moment_match(m, torch.zeros(2, 3, 3, dtype=F64))
+    mu, var = gp.predict(m)
+    torch.testing.assert_close(mean, mu)
+    torch.testing.assert_close(torch.diagonal(cov, dim1=-2, dim2=-1), var)
+    torch.testing.assert_close(
+        cov - torch.diag_embed(var), torch.zeros_like(cov), atol=1e-9, rtol=0
+    )
+    torch.testing.assert_close(io, torch.zeros_like(io))
+
+
+def test_moment_matching_gradients():
+    g = _gen(4)
+    gp = _random_gp(g, N=6, E=2, O=2)
+    m0, S0 = _random_gaussian(2, g)
+
+    def f(m, A):
+        S = A @ A.transpose(-1, -2) + 0.05 * torch.eye(2, dtype=F64)
+        mean, cov, io = gp.moment_match(m, S)
+        return mean, cov, io
+
+    A0 = torch.linalg.cholesky(S0[0])[None]
+    assert torch.autograd.gradcheck(f, (m0.requires_grad_(), A0.requires_grad_()))
+    left = 0.3 * torch.randn(2, 3, 5, 4, generator=g, dtype=F64, requires_grad=True)
+    right = 0.3 * torch.randn(2, 3, 5, 4, generator=g, dtype=F64, requires_grad=True)
+    W = torch.randn(3, 5, 5, generator=g, dtype=F64)
+    assert torch.autograd.gradcheck(_WeightedExpSum.apply, (left, right, W))
+
+
+def test_batched_moment_matching_equals_one_at_a_time():
+    g = _gen(5)
+    gp = _random_gp(g)
+    ms, Ss = zip(*(_random_gaussian(3, g) for _ in range(3)))
+    mean, cov, io = gp.moment_match(torch.cat(ms), torch.cat(Ss))
+    for b in range(3):
+        mb, cb, ib = gp.moment_match(ms[b], Ss[b])
+        torch.testing.assert_close(mean[b], mb[0])
+        torch.testing.assert_close(cov[b], cb[0])
+        torch.testing.assert_close(io[b], ib[0])
+
+
+def test_hyperparameter_fit_raises_the_marginal_likelihood_and_fits():
+    g = _gen(6)
+    X = torch.rand(60, 2, generator=g, dtype=F64) * 4 - 2
+    Y = torch.stack([torch.sin(2 * X[:, 0]), X[:, 1] ** 2], -1)
+    Y = Y + 0.01 * torch.randn(60, 2, generator=g, dtype=F64)
+    gp = SEGaussianProcess.fit(X, Y, iterations=40)
+    Xt = torch.rand(200, 2, generator=g, dtype=F64) * 3 - 1.5
+    Yt = torch.stack([torch.sin(2 * Xt[:, 0]), Xt[:, 1] ** 2], -1)
+    mu, _ = gp.predict(Xt)
+    assert ((mu - Yt) ** 2).mean().sqrt() < 0.05
+    assert torch.all(gp.noise_var.sqrt() < 0.05)
+    init = fit_se_hyperparameters(X, Y, iterations=0)
+    assert not torch.equal(init[0], gp.log_ls)
+
+
+@pytest.mark.parametrize("method", ["greedy", "random"])
+def test_subset_selection(method):
+    g = _gen(7)
+    X = torch.randn(300, 3, generator=g, dtype=F64)
+    idx = select_subset(X, 40, method=method, generator=g)
+    assert idx.shape == (40,) and torch.equal(idx, idx.unique())
+    assert torch.equal(select_subset(X[:30], 40, method=method), torch.arange(30))
+    gp = SEGaussianProcess.fit(X, X[:, :1] ** 2, iterations=5, max_points=50, subset=method)
+    assert gp.X.shape == (50, 3)
+    with pytest.raises(ValueError, match="subset method"):
+        select_subset(X, 10, method="fitc")
+
+
+# --------------------------------------------------------------------------- controller and cost
+def test_expected_saturating_cost_equals_monte_carlo():
+    g = _gen(8)
+    m, S = _random_gaussian(3, g)
+    target = torch.tensor([0.5, -0.2, 0.0], dtype=F64)
+    weights = torch.tensor([1.0, 2.0, 0.0], dtype=F64)  # a dropped dimension
+    exact = expected_saturating_cost(m, S, target, weights, 0.7)
+    x = _draws(m, S, MC, g)
+    _assert_mc(exact, saturating_cost(x, target, weights, 0.7)[:, None], "expected cost")
+    point = expected_saturating_cost(m, torch.zeros_like(S), target, weights, 0.7)
+    torch.testing.assert_close(point, saturating_cost(m, target, weights, 0.7))
+
+
+def test_sine_squashing_moments_equal_monte_carlo():
+    g = _gen(9)
+    m, S = _random_gaussian(2, g, scale=0.7)
+    mean, cov, gain = sin_squash_moments(m, S)
+    u = _draws(m, S, MC, g)
+    s = torch.sin(u)
+    _assert_mc(mean[0], s, "mean")
+    ds, du = s - s.mean(0), u - u.mean(0)
+    _assert_mc(cov[0], ds[:, :, None] * ds[:, None, :], "covariance")
+    _assert_mc(S[0] * gain[0], du[:, :, None] * ds[:, None, :], "cov[u, sin u]")
+
+
+def _controller(g: torch.Generator, gain: float = 10.0) -> RBFController:
+    c = RBFController(3, 2, 12, [-2.0, -1.0], [2.0, 3.0], generator=g)
+    with torch.no_grad():
+        c.targets.mul_(gain)  # RBF outputs of order 1: the sine is far from linear
+    return c
+
+
+def test_rbf_network_moment_matching_equals_monte_carlo():
+    g = _gen(10)
+    c = _controller(g)
+    m, S = _random_gaussian(3, g)
+    with torch.no_grad():
+        ls, sf2, beta = c._beta()
+        mean, cov, io = se_moment_match(m, S, c.centers, beta, ls, sf2)
+        x = _draws(m, S, MC, g)
+        p = c.unsquashed(x)
+    _assert_mc(mean[0], p, "mean")
+    dp, dx = p - p.mean(0), x - x.mean(0)
+    _assert_mc(cov[0], dp[:, :, None] * dp[:, None, :], "covariance")
+    _assert_mc(io[0], dx[:, :, None] * dp[:, None, :], "input-output covariance")
+
+
+def test_squashed_controller_moment_matching_close_to_monte_carlo():
+    """The sine step takes the RBF output Gaussian (PILCO's approximation): close to Monte Carlo
+    where the RBF output is nearly Gaussian (within 3% of the largest entry), exact at a
+    point."""
+    g = _gen(11)
+    c = _controller(g, gain=3.0)
+    m, S = _random_gaussian(3, g, scale=0.1)
+    with torch.no_grad():
+        mean, cov, cross = c.moment_match(m, S)
+        x = _draws(m, S, MC, g)
+        u = c(x)
+        du, dx = u - u.mean(0), x - x.mean(0)
+        for exact, mc in (
+            (mean[0], u.mean(0)),
+            (cov[0], du.T @ du / MC),
+            (cross[0], dx.T @ du / MC),
+        ):
+            assert torch.all((exact - mc).abs() <= 0.03 * exact.abs().max()), (exact, mc)
+        point, pcov, _ = c.moment_match(m, torch.zeros_like(S))
+        torch.testing.assert_close(point, c(m))
+        torch.testing.assert_close(pcov, torch.zeros_like(pcov), atol=1e-12, rtol=0)
+    assert torch.all(c(10 * torch.randn(100, 3, generator=g, dtype=F64)) <= torch.tensor([2, 3]))
+
+
+# --------------------------------------------------------------------------- the agent
+TINY = PILCOConfig(
+    episodes=2,
+    horizon=5,
+    basis_functions=5,
+    policy_iterations=3,
+    gp_iterations=5,
+    max_data=30,
+    start_samples=100,
+    eval_episodes=2,
+    max_episode_steps=20,
+)
+
+
+@pytest.fixture(scope="module")
+def trained() -> PILCOAgent:
+    return PILCOAgent("Pendulum-v1", TINY, seed=0).learn()
+
+
+def test_history_and_evaluation_on_a_separate_env(monkeypatch):
+    seen = []
+
+    def spy(agent, env, **kw):
+        seen.append(env)
+        return real(agent, env, **kw)
+
+    real = pilco_module.evaluate
+    monkeypatch.setattr(pilco_module, "evaluate", spy)
+    agent = PILCOAgent("Pendulum-v1", TINY, seed=0).learn()
+    assert agent.eval_env is not agent.env and seen and all(e is agent.eval_env for e in seen)
+    assert [h["episode"] for h in agent.history] == [1, 2]
+    for h in agent.history:
+        assert {"episode", "return", "steps", "eval/mean_return"} <= set(h)
+        assert h["steps"] == 20 and np.isfinite(h["eval/mean_return"])
+    env = gymnasium.make("Pendulum-v1")
+    on_object = PILCOAgent(env, TINY)
+    assert on_object.env is env and on_object.eval_env is not env
+
+
+def test_predict_shapes_and_sb3_surface(trained):
+    obs = np.array([0.1, 0.9, -0.3], dtype=np.float32)
+    action, state = trained.predict(obs, state="s", episode_start=np.array([True]))
+    assert action.shape == (1,) and state == "s" and action.dtype == np.float32
+    batch, _ = trained.predict(np.tile(obs, (4, 1)))
+    assert batch.shape == (4, 1) and np.allclose(batch, action)
+    assert np.all(
+        np.abs(trained.predict(100 * np.random.default_rng(0).normal(size=(50, 3)))[0]) <= 2.0
+    )
+    env = Monitor(gymnasium.make("Pendulum-v1", max_episode_steps=10))
+    mean, _ = evaluate_policy(trained, env, n_eval_episodes=1)
+    assert np.isfinite(mean)
+    with pytest.raises(ValueError, match="shape"):
+        trained.predict(np.zeros(4))
+    with pytest.raises(ValueError, match="NaN"):
+        trained.predict(np.array([np.nan, 0.0, 0.0]))
+
+
+def test_save_load_round_trip(trained, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    trained.save("x.pt")
+    assert isinstance(torch.load("x.pt", weights_only=True), dict)
+    loaded = PILCOAgent.load("x.pt")
+    obs = np.random.default_rng(0).normal(size=(7, 3))
+    assert np.array_equal(trained.predict(obs)[0], loaded.predict(obs)[0])
+    assert loaded.history == trained.history and loaded.config == trained.config
+    m0, S0 = trained.start_gaussian()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.rollout(m0, S0)[0], trained.rollout(m0, S0)[0])
+    with pytest.raises(ValueError, match="not a PILCOAgent checkpoint"):
+        torch.save({"agent": "Other"}, "y.pt")
+        PILCOAgent.load("y.pt")
+
+
+def test_same_seed_same_result(trained):
+    again = PILCOAgent("Pendulum-v1", TINY, seed=0).learn()
+    keys = ("return", "eval/mean_return", "train/expected_cost")
+    assert [[h.get(k) for k in keys] for h in again.history] == [
+        [h.get(k) for k in keys] for h in trained.history
+    ]
+    for p, q in zip(again.controller.parameters(), trained.controller.parameters()):
+        assert torch.equal(p, q)
+    other = PILCOAgent("Pendulum-v1", TINY, seed=1).learn()
+    assert other.history[0]["return"] != trained.history[0]["return"]
+
+
+class _Drift(gymnasium.Env):
+    """x' = x + 0.1 u on a 2-D state: a task the library knows nothing about."""
+
+    observation_space = gymnasium.spaces.Box(-10.0, 10.0, (2,), np.float64)
+    action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.np_random.uniform(-1, 1, 2)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.x = self.x + 0.1 * np.asarray(action, dtype=np.float64)
+        return self.x.copy(), -float(np.sum(self.x**2)), False, False, {}
+
+
+def test_bad_input_and_a_task_without_a_target():
+    with pytest.raises(ValueError, match="continuous actions"):
+        PILCOAgent("CartPole-v1", TINY)
+    with pytest.raises(ValueError, match="horizon must be >= 1"):
+        PILCOConfig(horizon=0)
+    with pytest.raises(ValueError, match="subset"):
+        PILCOConfig(subset="fitc")
+    with pytest.raises(ValueError, match="shape"):
+        PILCOAgent("Pendulum-v1", TINY, target_state=(1.0, 0.0))
+    gymnasium.register("PilcoDrift-v0", entry_point=_Drift, max_episode_steps=15)
+    try:
+        with pytest.raises(ValueError, match="no target state"):
+            PILCOAgent("PilcoDrift-v0", TINY)
+        agent = PILCOAgent("PilcoDrift-v0", TINY, target_state=(0.0, 0.0), cost_width=1.0)
+        agent.learn()
+        assert len(agent.history) == 2 and agent.history[1]["steps"] == 15
+    finally:
+        gymnasium.registry.pop("PilcoDrift-v0", None)
+
+
+def test_per_task_defaults():
+    assert pilco_config("Pendulum-v1") == pilco_module.PILCO_CONFIGS["Pendulum-v1"]
+    assert pilco_config("MountainCarContinuous-v0").horizon > pilco_config("Pendulum-v1").horizon
+    assert pilco_config("Unknown-v0", horizon=7).horizon == 7
+
+
+@pytest.mark.slow
+def test_pilco_improves_on_a_short_pendulum_swing_up():
+    """Two learned controllers against the random one, on 100-step episodes."""
+    cfg = pilco_config(
+        "Pendulum-v1",
+        episodes=3,
+        horizon=40,
+        policy_iterations=80,
+        eval_episodes=5,
+        max_episode_steps=100,
+    )
+    agent = PILCOAgent("Pendulum-v1", cfg, seed=0).learn()
+    first = agent.history[0]["eval/mean_return"]
+    best = max(h["eval/mean_return"] for h in agent.history[1:])
+    assert best > first + 100, [h["eval/mean_return"] for h in agent.history]
