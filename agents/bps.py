@@ -15,7 +15,6 @@ common to all candidates of that generation, so the policy cannot overfit fixed 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -27,7 +26,6 @@ import numpy as np
 import torch
 
 from agents import dashboard, persistence
-from bayes_policy_search.belief import DenseBelief
 from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.envs import check_env_spaces
 from bayes_policy_search.evaluation import Episode, evaluate, run_episode
@@ -39,23 +37,9 @@ from bayes_policy_search.search import PolicySearch
 from bayes_policy_search.seeding import Seeds
 from bayes_policy_search.tasks import Task, check_task_functions, resolve_config, resolve_task
 from bayes_policy_search.validation import as_array, as_device, as_int
-from bayes_policy_search.world_model import WorldModel
+from bayes_policy_search.world_model import BeliefState, WorldModel
 
 Callback = Callable[[str, dict[str, Any]], None]
-
-
-@dataclasses.dataclass
-class BeliefState:
-    """What :meth:`BayesPolicySearchAgent.predict` carries between steps, as SB3's recurrent
-    policies carry their hidden state: the beliefs of ``n`` episodes and their last (s, a)."""
-
-    beliefs: list[DenseBelief]
-    fit_count: int
-    prev: tuple[torch.Tensor, torch.Tensor] | None = None
-
-    @property
-    def n(self) -> int:
-        return self.beliefs[0].batch
 
 
 class BayesPolicySearchAgent:
@@ -176,11 +160,7 @@ class BayesPolicySearchAgent:
         observation and action to this observation, except where ``episode_start`` is True,
         where it starts afresh. The state is updated in place and returned. Before the first
         fit, or with belief input off, the state stays None."""
-        obs = (
-            np.asarray(observation, dtype=np.float64)
-            if not isinstance(observation, torch.Tensor)
-            else observation.double().numpy()
-        )
+        obs = np.asarray(observation, dtype=np.float64)
         if obs.ndim not in (1, 2) or obs.shape[-1] != self.state_dim:
             raise ValueError(
                 f"observation must be (S={self.state_dim},) or (n, S), received {obs.shape}"
@@ -194,7 +174,7 @@ class BayesPolicySearchAgent:
         if self.world.embedding is not None and not self.world.fitted:
             e, state = torch.zeros(n, self.world.belief_dim, dtype=torch.float64), None
         elif self.world.embedding is not None:
-            state = self._step_belief(state, episode_start, s)
+            state = self.world.step_belief(state, episode_start, s, self.fit_count)
             e = self.world.embed(state.beliefs)
         with torch.no_grad():
             a = self.policy(s, e).detach().to(torch.float64)
@@ -204,27 +184,6 @@ class BayesPolicySearchAgent:
         if state is not None:
             state.prev = (s, torch.as_tensor(a_env, dtype=torch.float64))
         return (a_env[0] if single else a_env), state
-
-    def _step_belief(
-        self, state: BeliefState | None, episode_start: Any, s: torch.Tensor
-    ) -> BeliefState:
-        n = s.shape[0]
-        if state is None:
-            return BeliefState(self.world.initial_beliefs(batch=n), self.fit_count)
-        if not isinstance(state, BeliefState) or state.fit_count != self.fit_count or state.n != n:
-            raise ValueError(
-                "state must be what predict returned for these episodes since the last fit; "
-                "pass state=None to start afresh"
-            )
-        starts = torch.zeros(n, dtype=torch.bool)
-        if episode_start is not None:
-            starts = torch.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1)).expand(n)
-        if state.prev is not None:
-            self.world.observe(state.beliefs, state.prev[0], state.prev[1], s)
-        if bool(starts.any()):
-            for b in state.beliefs:
-                b.reset_rows(starts)
-        return state
 
     # ------------------------------------------------------------------ Algorithm 2
     def _random_episode(self) -> None:

@@ -7,6 +7,7 @@ Dimension names: S state dim, A action dim, B lockstep episodes, K belief embedd
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -24,6 +25,21 @@ from bayes_policy_search.seeding import Seeds
 
 RewardFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 _DATA_KEYS = ("obs", "act", "rew", "next")
+
+
+@dataclasses.dataclass
+class BeliefState:
+    """What the agent's ``predict`` carries between steps, as SB3's recurrent policies carry
+    their hidden state: the beliefs of ``n`` episodes, the fit they belong to, their last
+    ``(s, a)``."""
+
+    beliefs: list[DenseBelief]
+    fit_count: int
+    prev: tuple[Tensor, Tensor] | None = None
+
+    @property
+    def n(self) -> int:
+        return self.beliefs[0].batch
 
 
 class WorldModel:
@@ -256,6 +272,31 @@ class WorldModel:
         if len(beliefs) > 1:
             xr = self.reward_input(x, s_next)
             beliefs[1].observe_input(xr if beliefs[1].batched else xr[0])
+
+    def step_belief(
+        self, state: BeliefState | None, episode_start: Any, s: Tensor, fit_count: int
+    ) -> BeliefState:
+        """The belief state carried by ``predict`` (SB3's recurrent-state way), moved to the
+        observations ``s (n, S)``: fresh at the fitted posterior when ``state`` is None; else
+        updated with the transition from its last ``(s, a)`` to ``s``, and reset where
+        ``episode_start (n,)`` is True. Updated in place and returned."""
+        n = s.shape[0]
+        if state is None:
+            return BeliefState(self.initial_beliefs(batch=n), fit_count)
+        if not isinstance(state, BeliefState) or state.fit_count != fit_count or state.n != n:
+            raise ValueError(
+                "state must be what predict returned for these episodes since the last fit; "
+                "pass state=None to start afresh"
+            )
+        starts = torch.zeros(n, dtype=torch.bool)
+        if episode_start is not None:
+            starts = torch.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1)).expand(n)
+        if state.prev is not None:
+            self.observe(state.beliefs, state.prev[0], state.prev[1], s)
+        if bool(starts.any()):
+            for b in state.beliefs:
+                b.reset_rows(starts)
+        return state
 
     def embed(self, beliefs: list[DenseBelief]) -> Tensor:
         """``(B, K)`` embeddings of real-episode beliefs."""
