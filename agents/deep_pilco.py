@@ -295,7 +295,7 @@ class DeepPILCOAgent(PILCOBaseAgent):
 
     ``DeepPILCOAgent(env, config=None, *, seed=0, device="cpu", tensorboard_log=None,
     target_state=None, cost_weights=None, cost_width=None)``, the surface of
-    :class:`agents.pilco.PILCOAgent` (``device`` is accepted; everything runs on the CPU).
+    :class:`agents.pilco.PILCOAgent` (CPU only: any other ``device`` is refused).
     """
 
     config_class = DeepPILCOConfig

@@ -33,6 +33,7 @@ from bayes_policy_search.envs.registry import check_env_spaces
 from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, evaluate, run_episode
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.tasks import Task, get_task
+from bayes_policy_search.validation import as_device
 
 __all__ = [
     "PILCO_CONFIGS",
@@ -186,7 +187,12 @@ class PILCOBaseAgent:
             )
         self.config = config
         self.seed = int(seed)
-        self.device = torch.device(device)
+        self.device = as_device(device)
+        if self.device.type != "cpu":  # never ignore the argument: say so
+            raise ValueError(
+                f"{type(self).__name__} runs on the CPU only (device={device!r}); pass "
+                f"device='cpu'"
+            )
         self.target_state, self.cost_weights, self.cost_width = self._cost(
             target_state, cost_weights, cost_width
         )
@@ -447,7 +453,7 @@ class PILCOAgent(PILCOBaseAgent):
     target_state=None, cost_weights=None, cost_width=None)``: ``env`` a gymnasium id or env
     (the task's ``make_env`` builds the separate evaluation env); ``config`` None takes the
     per-task default of :data:`PILCO_CONFIGS`; the cost arguments override the task's. The
-    model is fitted in float64 on the CPU (``device`` is accepted for the common surface).
+    model is fitted in float64 on the CPU (any other ``device`` is refused).
     """
 
     config_class = PILCOConfig

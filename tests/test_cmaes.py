@@ -44,7 +44,9 @@ def test_minimises_sphere(report: str):
     res = trainer.optimize(sphere, np.zeros(N), callback=seen.append)
     assert np.abs(res.theta - TARGET).max() < 1e-3
     assert res.best_fitness > -1e-6
-    assert len(res.history) == 120 and seen == res.history
+    assert len(res.history) == 120
+    assert [{k: v for k, v in e.items() if k != "fitness"} for e in seen] == res.history
+    assert all(e["fitness"].shape == (10,) and e["best"] == e["fitness"].max() for e in seen)
     assert set(res.history[0]) == {"generation", "best", "mean", "sigma", "n_nonfinite"}
     assert res.best_fitness == max(h["best"] for h in res.history)
     assert res.best_fitness == pytest.approx(float(sphere(torch.from_numpy(res.best_theta)[None])))

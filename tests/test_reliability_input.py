@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from agents import BayesPolicySearchAgent, DDPGAgent
+from agents import BayesPolicySearchAgent, DDPGAgent, PILCOAgent
 from agents.ddpg import DDPGConfig
 from bayes_policy_search import BPSConfig, CMAESConfig, RewardPrior, thesis_config
 from bayes_policy_search.resources import rollout_bytes
@@ -62,6 +62,7 @@ def test_numpy_integers_are_welcome_and_normalised():
         (lambda: DDPGAgent("Pendulum-v1", device="nonsense"), "unknown device"),
         (lambda: DDPGAgent("Pendulum-v1").learn(episodes=2.5), "episodes must be an integer"),
         (lambda: DDPGConfig(batch_size=True), "batch_size must be an integer"),
+        (lambda: PILCOAgent("Pendulum-v1", device="meta"), "not supported"),
         (lambda: BayesPolicySearchAgent("CarRacing-v3", None), "not installed|Box"),
     ],
 )
