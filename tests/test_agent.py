@@ -540,8 +540,9 @@ def test_train_script_flags_are_the_config_fields():
     ],
 )
 def test_train_script_runs_the_pilco_baselines(tmp_path, flags):
-    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *flags, "--episodes", "2",
-           "--horizon", "5", "--eval-episodes", "1", "--logdir", str(tmp_path), "--quiet"]  # fmt: skip
+    tiny_flags = ["--episodes", "2", "--horizon", "5", "--eval-episodes", "1", "--quiet"]
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *flags, *tiny_flags]
+    cmd += ["--logdir", str(tmp_path)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     (run_dir,) = list(tmp_path.iterdir())

@@ -140,7 +140,17 @@ def die():
     os.kill(os.getpid(), signal.SIGKILL)
 
 
-if phase == "fit":  # during the third epoch's model fit
+if phase == "first":  # mid first (random) episode, step 10: only the start checkpoint exists
+    orig_step, steps = agent.env.step, [0]
+
+    def step(action):
+        steps[0] += 1
+        if steps[0] == 10:
+            die()
+        return orig_step(action)
+
+    agent.env.step = step
+elif phase == "fit":  # during the third epoch's model fit
     orig_fit, calls = agent.world.dynamics.fit, [0]
 
     def fit(*a, **k):
@@ -188,7 +198,7 @@ def uninterrupted(tmp_path_factory):
     return _state(BayesPolicySearchAgent("Pendulum-v1", cfg, seed=5).learn(checkpoint_dir=d))
 
 
-@pytest.mark.parametrize("phase", ["fit", "cmaes", "episode", "write"])
+@pytest.mark.parametrize("phase", ["first", "fit", "cmaes", "episode", "write"])
 def test_kill_9_in_each_phase_then_resume_is_identical(tmp_path, phase, uninterrupted):
     proc = subprocess.run(
         [sys.executable, "-c", _KILL_WORKER, phase, str(tmp_path)],
@@ -199,6 +209,6 @@ def test_kill_9_in_each_phase_then_resume_is_identical(tmp_path, phase, uninterr
     )
     assert proc.returncode == -signal.SIGKILL, proc.stderr  # it really was killed mid-run
     resumed = BayesPolicySearchAgent.resume(tmp_path)
-    assert resumed.num_episodes == 2
+    assert resumed.num_episodes == (0 if phase == "first" else 2)
     resumed.learn(checkpoint_dir=tmp_path)
     _same(uninterrupted, _state(resumed))

@@ -123,3 +123,27 @@ def test_a_checkpoint_of_another_env_is_not_resumed(tmp_path):
         proc.stderr
     )
     assert sorted(p.name for p in run.iterdir()) == before  # nothing written, nothing lost
+
+
+def test_a_kill_during_the_fallbacks_first_save_keeps_a_loadable_checkpoint(tmp_path, monkeypatch):
+    _run(tmp_path, 2)
+    _truncate(tmp_path / "checkpoint.pt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        agent = BayesPolicySearchAgent.resume(tmp_path)  # from checkpoint.prev.pt
+
+    class Killed(BaseException):
+        pass
+
+    def half_then_die(path, data):  # what a kill -9 half-way through the write leaves
+        path.write_bytes(data[: len(data) // 2])
+        raise Killed
+
+    monkeypatch.setattr(persistence, "_write", half_then_die)
+    with pytest.raises(Killed):
+        agent.learn(3, checkpoint_dir=tmp_path)
+    monkeypatch.undo()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        again = BayesPolicySearchAgent.resume(tmp_path)
+    assert again.num_episodes == 1  # the good previous checkpoint survived
