@@ -159,7 +159,8 @@ class BayesPolicySearchAgent:
         posterior); each call first updates it with the transition from the previous call's
         observation and action to this observation, except where ``episode_start`` is True,
         where it starts afresh. The state is updated in place and returned. Before the first
-        fit, or with belief input off, the state stays None."""
+        fit, or with belief input off, the state stays None. The policy is deterministic, so
+        ``deterministic`` changes nothing (as for SB3's DDPG and TD3)."""
         obs = np.asarray(observation, dtype=np.float64)
         if obs.ndim not in (1, 2) or obs.shape[-1] != self.state_dim:
             raise ValueError(

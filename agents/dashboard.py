@@ -23,6 +23,10 @@ def figures_available() -> bool:
 def resolve_figures(requested: bool | None, logging: bool) -> bool:
     """Whether to draw model figures: ``None`` means "where matplotlib is installed"."""
     if not logging:
+        if requested:
+            raise ValueError(
+                "tensorboard_figures=True needs tensorboard_log=DIR (figures go to TensorBoard)"
+            )
         return False
     if requested is None:
         return figures_available()

@@ -309,12 +309,10 @@ def get_task(env_id: str, **make_kwargs: Any) -> Task:
 
 
 def thesis_config(env_id: str, **overrides: Any) -> BPSConfig:
-    """The thesis settings for ``env_id`` (BPSConfig's defaults for other ids, including the
-    name of a user's env that is not registered), with ``overrides`` (fields of
-    :class:`BPSConfig`)."""
-    if env_id in THESIS_TASKS or env_id in gymnasium.registry:
-        return get_task(env_id).config(**overrides)
-    return BPSConfig(env_id=env_id, **overrides)
+    """The thesis settings for ``env_id`` (BPSConfig's defaults for another registered id),
+    with ``overrides`` (fields of :class:`BPSConfig`). An id gymnasium does not know is an
+    error with close matches; for a user's unregistered env use ``BPSConfig(...)``."""
+    return get_task(env_id).config(**overrides)
 
 
 def resolve_task(env: Any, user: dict[str, Any]) -> tuple[Task, gymnasium.Env]:

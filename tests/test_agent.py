@@ -33,7 +33,9 @@ def tiny(env_id="Pendulum-v1", **kw) -> BPSConfig:
         cmaes=CMAESConfig(popsize=4, generations=2),
     )
     base.update(kw)
-    return thesis_config(env_id, **base)
+    if env_id in gymnasium.registry:
+        return thesis_config(env_id, **base)
+    return BPSConfig(env_id=env_id, **base)  # a user's env: no thesis settings
 
 
 def test_learn_predict_save_load_round_trip(tmp_path):

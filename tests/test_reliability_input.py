@@ -208,3 +208,10 @@ def test_ddpg_refuses_nan_observations_while_training():
 
 def test_bpsconfig_without_env_accepts_any_env():
     assert BPSConfig().env_id is None
+
+
+def test_unknown_ids_and_ignored_arguments_are_errors():
+    with pytest.raises(ValueError, match=r"Unknown environment id 'Pendulum-v2'.*Pendulum-v1"):
+        thesis_config("Pendulum-v2")
+    with pytest.raises(ValueError, match="tensorboard_figures=True needs tensorboard_log"):
+        BayesPolicySearchAgent("Pendulum-v1", tiny(), tensorboard_figures=True)
