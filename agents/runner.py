@@ -41,7 +41,9 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
 
     "bps": ``thesis_config(spec.env)`` with the overrides merged into its ``to_dict()`` and
     ``episodes = spec.episodes``, built by ``BPSConfig.from_dict``. "ddpg": the zoo settings
-    for the env (``DDPGConfig()`` for other ids) with the overrides. "regression": the BPSConfig
+    for the env (``DDPGConfig()`` for other ids) with the overrides. "pilco", "deep_pilco": the
+    task's default (``pilco_config``/``deep_pilco_config``) with the overrides and ``episodes =
+    spec.episodes``. "regression": the BPSConfig
     as for "bps", its resolved dict with the study's settings under ``study`` (so that they
     enter the config sha): ``trajectories`` and ``state_dims`` of the spec.
 
@@ -66,12 +68,23 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
         if spec.agent == "regression":
             resolved["study"] = _study_settings(spec)
     else:
-        from agents.ddpg import ZOO_CONFIGS, DDPGConfig
+        if spec.agent == "ddpg":
+            from agents.ddpg import ZOO_CONFIGS, DDPGConfig
 
-        base = ZOO_CONFIGS.get(spec.env, DDPGConfig())
-        merged = _merge(dataclasses.asdict(base), spec.overrides, DDPGConfig, where)
+            cls, base = DDPGConfig, ZOO_CONFIGS.get(spec.env, DDPGConfig())
+        elif spec.agent == "pilco":
+            from agents.pilco import PILCOConfig, pilco_config
+
+            cls, base = PILCOConfig, pilco_config(spec.env)
+        else:  # "deep_pilco"
+            from agents.deep_pilco import DeepPILCOConfig, deep_pilco_config
+
+            cls, base = DeepPILCOConfig, deep_pilco_config(spec.env)
+        merged = _merge(dataclasses.asdict(base), spec.overrides, cls, where)
+        if spec.agent != "ddpg":  # the PILCO agents' config holds the episode count
+            merged["episodes"] = spec.episodes
         try:
-            config = DDPGConfig(**merged)
+            config = cls(**merged)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: {_one_line(e)}") from None
         resolved = dataclasses.asdict(config)
@@ -146,11 +159,18 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
 
         agent = BayesPolicySearchAgent(spec.env, config, seed=seed)
         agent.learn()
-    else:
+    elif spec.agent == "ddpg":
         from agents.ddpg import DDPGAgent
 
         agent = DDPGAgent(spec.env, config, seed=seed)
         agent.learn(episodes=spec.episodes)
+    else:
+        from agents.deep_pilco import DeepPILCOAgent
+        from agents.pilco import PILCOAgent
+
+        kind = PILCOAgent if spec.agent == "pilco" else DeepPILCOAgent
+        agent = kind(spec.env, config, seed=seed)
+        agent.learn()
     wall = time.perf_counter() - t0
     row = {
         "schema": ROW_SCHEMA,

@@ -3,7 +3,7 @@
 An experiment is a small TOML file ``experiments/NAME.toml`` (the file's stem is its name)::
 
     description = "Thesis defaults on Pendulum."
-    agent = "bps"                 # "bps", "ddpg" or "regression"
+    agent = "bps"                 # "bps", "ddpg", "pilco", "deep_pilco" or "regression"
     env = "Pendulum-v1"           # gymnasium id
     seeds = [0, 1, 2]
     episodes = 10                 # real episodes per seed, the random ones included
@@ -81,7 +81,7 @@ __all__ = [
 ROW_SCHEMA = 1
 """Version of the row layout written by ``agents.runner.run_seed`` (a row's ``schema``)."""
 
-AGENTS = ("bps", "ddpg", "regression")
+AGENTS = ("bps", "ddpg", "pilco", "deep_pilco", "regression")
 NONE_STRING = "none"
 """In ``[overrides]``, this string sets an optional (``X | None``) config field to None."""
 
@@ -148,13 +148,14 @@ class ExperimentSpec:
     """the file's stem; letters, digits, ``_`` and ``-`` only (rows go to ``NAME.jsonl``)"""
     agent: str
     """"bps" (:class:`agents.bps.BayesPolicySearchAgent`), "ddpg" (:class:`agents.ddpg.
-    DDPGAgent`) or "regression" (the model checks of :mod:`bayes_policy_search.diagnostics`)"""
+    DDPGAgent`), "pilco" and "deep_pilco" (:mod:`agents.pilco`, :mod:`agents.deep_pilco`) or
+    "regression" (the model checks of :mod:`bayes_policy_search.diagnostics`)"""
     env: str
     """gymnasium id"""
     seeds: tuple[int, ...]
     """agent seeds, one training run each"""
     episodes: int
-    """real episodes per run (for "bps" the random ones included; for "regression" the random
+    """real episodes per run (for "bps" and the PILCO agents the random ones included; for "regression" the random
     training episodes)"""
     description: str = ""
     threshold: float | None = None

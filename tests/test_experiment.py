@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from agents.runner import experiment_status, resolve_config, run_experiment
@@ -147,6 +148,32 @@ def test_repo_experiments_load_and_resolve():
             assert resolved["episodes"] == spec.episodes and resolved["env_id"] == spec.env
     assert resolve_config(specs["pendulum_no_tracking"])[1]["belief_tracking"] is False
     assert resolve_config(specs["pendulum_ddpg"])[1]["eval_every"] == 1
+    for kind in ("pilco", "deep_pilco"):
+        config, resolved = resolve_config(specs[f"pendulum_{kind}"])
+        assert config.episodes == resolved["episodes"] == specs[f"pendulum_{kind}"].episodes
+
+
+@pytest.mark.parametrize("kind", ["pilco", "deep_pilco"])
+def test_pilco_kinds_run_one_seed(tmp_path, kind):
+    """The PILCO agents run through the runner: overrides reach the agent, rows hold the
+    per-episode evaluations on the env's own reward."""
+    from agents.runner import run_seed
+
+    model = (
+        "gp_iterations = 2\npolicy_iterations = 1\n"
+        if kind == "pilco"
+        else "model_steps = 2\npolicy_steps = 1\nhidden = [8]\n"
+    )
+    body = (
+        f'agent = "{kind}"\nenv = "Pendulum-v1"\nseeds = [0]\nepisodes = 2\n[overrides]\n'
+        "horizon = 5\neval_episodes = 1\nmax_episode_steps = 10\n" + model
+    )
+    spec = load_spec(_spec_file(tmp_path, body))
+    row = run_seed(spec, 0)
+    assert row["agent"] == kind and row["config"]["horizon"] == 5
+    assert [h["episode"] for h in row["history"]] == [1, 2]
+    assert [h["steps"] for h in row["history"]] == [10, 10]
+    assert all(np.isfinite(h["eval/mean_return"]) for h in row["history"])
 
 
 # ------------------------------------------------------------------------------ end to end
