@@ -9,10 +9,14 @@ version, episode count), and loading checks all of it.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 import os
+import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +56,33 @@ def config_hash(config: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
+_DEFERRED = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def deferred_signals() -> Iterator[None]:
+    """SIGINT and SIGTERM held back until the block ends, then delivered (Ctrl-C, ``kill``).
+
+    A checkpoint write is a critical section: an interrupt inside it would leave the rotation
+    half done (only the previous checkpoint on disk). The signals are blocked with
+    ``pthread_sigmask`` and the old mask restored on exit, so a signal that came during the
+    block is handled right after it, by whatever handler the process has (KeyboardInterrupt by
+    default). The mask is the calling thread's only and is always restored: no state is left
+    changed. Where the platform has no ``pthread_sigmask`` or this is not the main thread
+    (Python handles signals there only), the block runs as is.
+    """
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not (
+        threading.main_thread()
+    ):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _write(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` and fsync it."""
     with open(path, "wb") as f:
@@ -62,21 +93,23 @@ def _write(path: Path, data: bytes) -> None:
 
 def atomic_save(state: Any, path: Path) -> None:
     """The checksummed file of ``state`` written to a temporary file, fsynced, then renamed
-    over ``path`` (a kill at any point leaves the old file or the new one, never half)."""
+    over ``path`` (a kill at any point leaves the old file or the new one, never half; Ctrl-C
+    and SIGTERM wait until the rename is done)."""
     buf = io.BytesIO()
     torch.save(state, buf)
     payload = buf.getvalue()
     tmp = path.with_name(path.name + ".tmp")
-    _write(tmp, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
-    os.replace(tmp, path)
-    try:  # the rename itself on disk
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
+    with deferred_signals():  # no half-written .tmp left behind by Ctrl-C
+        _write(tmp, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+        os.replace(tmp, path)
+        try:  # the rename itself on disk
+            fd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError:
+            pass
 
 
 def save_agent(agent: Any, path: Path) -> None:
@@ -185,13 +218,14 @@ def checkpoint(agent: Any, directory: Path) -> Path:
     current, previous = directory / CHECKPOINT_NAME, directory / PREVIOUS_CHECKPOINT_NAME
     if agent.logger is not None:
         agent.logger.flush()  # events up to this episode are on disk before the checkpoint
-    if current.exists():
-        try:
-            read_checkpoint(current)
-            os.replace(current, previous)
-        except ValueError:
-            pass  # corrupt: overwritten below, the previous good copy stays
-    save_agent(agent, current)
+    with deferred_signals():  # rotation and write finish before Ctrl-C/SIGTERM is handled
+        if current.exists():
+            try:
+                read_checkpoint(current)
+                os.replace(current, previous)
+            except ValueError:
+                pass  # corrupt: overwritten below, the previous good copy stays
+        save_agent(agent, current)
     return current
 
 

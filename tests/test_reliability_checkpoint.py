@@ -147,3 +147,48 @@ def test_a_kill_during_the_fallbacks_first_save_keeps_a_loadable_checkpoint(tmp_
         warnings.simplefilter("ignore")
         again = BayesPolicySearchAgent.resume(tmp_path)
     assert again.num_episodes == 1  # the good previous checkpoint survived
+
+
+@pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
+def test_a_signal_during_a_checkpoint_write_waits_until_the_write_is_done(
+    tmp_path, monkeypatch, signum
+):
+    """Ctrl-C (or SIGTERM turned into KeyboardInterrupt, as train.py does) half-way through
+    the rotation and write is handled after it: both files load, the newest has the episode."""
+    import os
+    import signal
+
+    sig = getattr(signal, signum)
+    old_handler = signal.getsignal(sig)
+    if sig == signal.SIGTERM:
+
+        def _interrupt(signum, frame):
+            raise KeyboardInterrupt
+
+        signal.signal(sig, _interrupt)
+    agent = _run(tmp_path, 1)
+    write, sent = persistence._write, []
+
+    def signal_mid_write(path, data):
+        os.kill(os.getpid(), sig)  # arrives while the file is being written
+        sent.append(path.name)
+        write(path, data)
+
+    monkeypatch.setattr(persistence, "_write", signal_mid_write)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            agent.learn(2, checkpoint_dir=tmp_path)
+    finally:
+        signal.signal(sig, old_handler)
+    monkeypatch.undo()
+    assert sent == ["checkpoint.pt.tmp"]  # the interrupt came in the first write of episode 2
+    assert BayesPolicySearchAgent.load(tmp_path / "checkpoint.pt").num_episodes == 2
+    assert BayesPolicySearchAgent.load(tmp_path / "checkpoint.prev.pt").num_episodes == 1
+    assert not (tmp_path / "checkpoint.pt.tmp").exists()
+    # outside a write the signal is not held back
+    with pytest.raises(KeyboardInterrupt):
+        with persistence.deferred_signals():
+            pass
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(1000):  # a few bytecodes for the handler to run
+            pass
