@@ -24,7 +24,6 @@ from bayes_policy_search.experiment import (
     ExperimentSpec,
     _canonical,
     _is_int,
-    _merge,
     _one_line,
     _versions,
     config_sha,
@@ -32,6 +31,7 @@ from bayes_policy_search.experiment import (
     git_state,
     read_rows,
 )
+from bayes_policy_search.overrides import merge_overrides
 
 __all__ = ["experiment_status", "resolve_config", "run_experiment", "run_seed"]
 
@@ -58,7 +58,7 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
             from bayes_policy_search.config import thesis_config
         base = thesis_config(spec.env)
         cls: Any = type(base)  # BPSConfig
-        merged = _merge(base.to_dict(), spec.overrides, cls, where)
+        merged = merge_overrides(base.to_dict(), spec.overrides, cls, where)
         merged["episodes"] = spec.episodes
         try:
             config = cls.from_dict(merged)
@@ -80,7 +80,7 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
             from agents.deep_pilco import DeepPILCOConfig, deep_pilco_config
 
             cls, base = DeepPILCOConfig, deep_pilco_config(spec.env)
-        merged = _merge(dataclasses.asdict(base), spec.overrides, cls, where)
+        merged = merge_overrides(dataclasses.asdict(base), spec.overrides, cls, where)
         if spec.agent != "ddpg":  # the PILCO agents' config holds the episode count
             merged["episodes"] = spec.episodes
         try:
