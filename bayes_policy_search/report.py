@@ -19,6 +19,17 @@ Experiments of agent "regression" (the thesis's model checks,
 RMSE and calibration (:func:`regression_section`), their figures the thesis's
 (``fig_NAME_one_step.png``, ``fig_NAME_trajectories.png``, ``fig_NAME_reward.png``, drawn from
 the lowest seed's row), and the summary table leaves them out.
+
+A comparison (the thesis's Figs 4.9, 4.14 and 4.15: agents side by side on one task) is a
+small file ``experiments/comparisons/NAME.toml`` naming the experiments to set beside each
+other::
+
+    title = "Thesis Fig. 4.9(a): BPS against DDPG on Pendulum-v1"
+    experiments = ["pendulum_defaults", "pendulum_ddpg_early"]
+
+Its section (key NAME, where one of its experiments has rows) is one line per experiment
+(median evaluation after each real episode, reach, stays, wall time) and its figure
+``fig_NAME.png`` their curves on one axis; experiments without rows yet are listed as not run.
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ import os
 import re
 import statistics
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +46,7 @@ from bayes_policy_search.experiment import (
     ROW_SCHEMA,
     ExperimentSpec,
     SeedSummary,
+    _tomllib,
     episode_evals,
     list_specs,
     read_rows,
@@ -43,8 +56,11 @@ from bayes_policy_search.experiment import (
 
 __all__ = [
     "SUMMARY_KEY",
+    "Comparison",
     "collect_rows",
+    "comparison_section",
     "experiment_section",
+    "load_comparisons",
     "markdown_sections",
     "regression_section",
     "render_regions",
@@ -100,6 +116,44 @@ def _specs(
     return {name: files.get(name) or spec_of_row(rows[-1], name) for name, rows in by_name.items()}
 
 
+@dataclass(frozen=True)
+class Comparison:
+    """Experiments set side by side (``experiments/comparisons/NAME.toml``)."""
+
+    name: str
+    title: str
+    experiments: tuple[str, ...]
+
+
+def load_comparisons(experiments_dir: str | os.PathLike | None) -> list[Comparison]:
+    """The comparisons in ``experiments_dir/comparisons/*.toml``, sorted by name (none where
+    the folder does not exist).
+
+    Raises:
+        ValueError: one line naming the file and the bad key.
+    """
+    if experiments_dir is None:
+        return []
+    folder = Path(experiments_dir) / "comparisons"
+    out = []
+    for path in sorted(folder.glob("*.toml")):
+        where = f"comparison {path}"
+        try:
+            d = _tomllib().loads(path.read_text())
+        except Exception as e:
+            raise ValueError(f"{where}: not valid TOML ({str(e).splitlines()[0]})") from None
+        unknown = sorted(set(d) - {"title", "experiments"})
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}; it takes title, experiments")
+        names = d.get("experiments")
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            raise ValueError(f"{where}: experiments must be a non-empty list of names")
+        if not _NAME_RE.match(path.stem):
+            raise ValueError(f"{where}: the name may hold letters, digits, _ and - only")
+        out.append(Comparison(path.stem, str(d.get("title", path.stem)), tuple(names)))
+    return out
+
+
 # ---------------------------------------------------------------------------------- tables
 def markdown_sections(
     by_name: Mapping[str, Sequence[Mapping[str, Any]]],
@@ -116,7 +170,48 @@ def markdown_sections(
     }
     learning = {n: r for n, r in by_name.items() if not _is_regression(specs[n])}
     sections[SUMMARY_KEY] = summary_section(learning, specs)
+    for comp in load_comparisons(experiments_dir):
+        if any(n in learning for n in comp.experiments):
+            sections[comp.name] = comparison_section(comp, learning, specs)
     return sections
+
+
+def comparison_section(
+    comp: Comparison,
+    by_name: Mapping[str, Sequence[Mapping[str, Any]]],
+    specs: Mapping[str, ExperimentSpec],
+) -> str:
+    """One comparison: its title, one line per experiment with rows (agent, seeds, the median
+    over seeds of the evaluation mean return after each real episode, reach, stays, median
+    wall time per run), and the experiments not run yet."""
+    present = [n for n in comp.experiments if n in by_name]
+    missing = [n for n in comp.experiments if n not in by_name]
+    lines = [f"**{comp.title}** (figure `fig_{comp.name}.png`)"]
+    if present:
+        evals = {n: [episode_evals(r) for r in by_name[n]] for n in present}
+        episodes = sorted({e for n in present for ev in evals[n] for e in ev})
+        head = ["experiment", "agent", "seeds", *[str(e) for e in episodes]]
+        head += ["reach", "stays", "median wall (s)"]
+        lines += ["", "Median evaluation mean return over seeds after each real episode:", ""]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|---|---|" + "---:|" * (len(head) - 2))
+        for name in present:
+            rows, spec = by_name[name], specs[name]
+            summaries = [seed_summary(r, spec) for r in rows]
+            n = len(summaries)
+            cells = [name, spec.agent, str(n)]
+            cells += [_num(_median([ev[e] for ev in evals[name] if e in ev])) for e in episodes]
+            if spec.criteria[0] is None:
+                cells += ["", ""]
+            else:
+                cells.append(f"{sum(bool(s.reached) for s in summaries)} / {n}")
+                cells.append(f"{sum(bool(s.stays) for s in summaries)} / {n}")
+            cells.append(f"{_median([s.wall_s for s in summaries]):.0f}")
+            lines.append("| " + " | ".join(cells) + " |")
+        lines += ["", f"Rows: {_commits([r for n in present for r in by_name[n]])}."]
+    if missing:
+        lines += ["", f"Not run yet: {', '.join(missing)}."]
+    return "\n".join(lines)
 
 
 def experiment_section(rows: Sequence[Mapping[str, Any]], spec: ExperimentSpec) -> str:
@@ -221,8 +316,8 @@ def write_figures(
     experiments_dir: str | os.PathLike | None = None,
 ) -> list[Path]:
     """PNG learning curves: ``curve_NAME.png`` per experiment (median and min-max band over
-    seeds of the evaluation mean return vs real episode) and ``compare_ENV.png`` for every env
-    shared by several experiments; for "regression" experiments the thesis's model figures
+    seeds of the evaluation mean return vs real episode) and ``fig_NAME.png`` per comparison
+    (:func:`load_comparisons`) with rows; for "regression" experiments the thesis's model figures
     instead (:func:`_regression_figures`). Returns the paths written.
 
     Uses matplotlib's Agg canvas directly (no pyplot, no global backend change).
@@ -276,12 +371,14 @@ def write_figures(
             f"{name}: {spec.env} ({spec.agent}); median, min-max",
             out_dir / f"curve_{name}.png",
         )
-    envs: dict[str, list[str]] = {}
-    for name in sorted(by_name):
-        envs.setdefault(specs[name].env, []).append(name)
-    for env, names in envs.items():
-        if len(names) > 1:
-            draw(names, f"{env}: median and min-max over seeds", out_dir / f"compare_{env}.png")
+    for comp in load_comparisons(experiments_dir):
+        names = [n for n in comp.experiments if n in by_name]
+        if names:
+            draw(
+                names,
+                f"{comp.title}\nmedian and min-max over seeds",
+                out_dir / f"fig_{comp.name}.png",
+            )
     return written
 
 

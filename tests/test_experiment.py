@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from bayes_policy_search.experiment import (
 )
 from bayes_policy_search.report import (
     collect_rows,
+    load_comparisons,
     markdown_sections,
     render_regions,
     stale_regions,
@@ -280,13 +282,55 @@ def test_report_regions_check_and_write(smoke_results, tmp_path):
     assert subprocess.run([*cli, "--check", str(md)], capture_output=True).returncode == 1
 
 
+def _with_comparison(tmp_path, text: str) -> Path:
+    """A copy of the repo's experiments with one comparison file, ``comparisons/pair.toml``."""
+    folder = tmp_path / "experiments"
+    (folder / "comparisons").mkdir(parents=True)
+    shutil.copy(EXPERIMENTS / "smoke.toml", folder / "smoke.toml")
+    (folder / "comparisons" / "pair.toml").write_text(text)
+    return folder
+
+
 def test_report_figures(smoke_results, tmp_path):
     _, _, rows, _ = smoke_results
     by_name = {"smoke": rows, "smoke_copy": [{**r, "experiment": "smoke_copy"} for r in rows]}
-    paths = write_figures(by_name, tmp_path, EXPERIMENTS)
+    experiments = _with_comparison(
+        tmp_path, 'title = "Smoke twice"\nexperiments = ["smoke", "smoke_copy", "absent"]\n'
+    )
+    paths = write_figures(by_name, tmp_path / "docs", experiments)
     names = sorted(p.name for p in paths)
-    assert names == ["compare_Pendulum-v1.png", "curve_smoke.png", "curve_smoke_copy.png"]
+    assert names == ["curve_smoke.png", "curve_smoke_copy.png", "fig_pair.png"]
     assert all(p.read_bytes()[:4] == b"\x89PNG" for p in paths)
+
+
+def test_report_comparison_section(smoke_results, tmp_path):
+    _, _, rows, _ = smoke_results
+    copy = [{**r, "experiment": "smoke_copy", "wall_s": 7.0} for r in rows]
+    experiments = _with_comparison(
+        tmp_path, 'title = "Smoke twice"\nexperiments = ["smoke", "smoke_copy", "absent"]\n'
+    )
+    sections = markdown_sections({"smoke": rows, "smoke_copy": copy}, experiments)
+    text = sections["pair"]
+    assert text.startswith("**Smoke twice** (figure `fig_pair.png`)")
+    assert "| experiment | agent | seeds | 1 | 2 | reach | stays | median wall (s) |" in text
+    med = [_median_eval(rows, e) for e in (1, 2)]
+    assert f"| smoke_copy | bps | 2 | {med[0]} | {med[1]} |" in text and "| 7 |" in text
+    assert text.endswith("Not run yet: absent.")
+    # a comparison none of whose experiments has rows has no section
+    assert "pair" not in markdown_sections({}, experiments)
+    for bad, message in [
+        ('experiments = "smoke"\n', "non-empty list"),
+        ('experiments = ["smoke"]\ntitel = "x"\n', "unknown key(s) ['titel']"),
+        ("experiments = [\n", "not valid TOML"),
+    ]:
+        (experiments / "comparisons" / "pair.toml").write_text(bad)
+        with pytest.raises(ValueError, match=re.escape(message)):
+            load_comparisons(experiments)
+
+
+def _median_eval(rows, episode: int) -> str:
+    values = sorted(r["history"][episode - 1]["eval/mean_return"] for r in rows)
+    return f"{sum(values) / len(values):.1f}"  # two seeds: the median is the mean
 
 
 # --------------------------------------------------------------------------------------- ray
