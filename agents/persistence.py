@@ -5,11 +5,17 @@ plain tensors and dicts only, read back with ``torch.load(weights_only=True)`` (
 file can run). The checksum catches truncated and corrupted files before torch sees them; the
 payload records what it belongs to (agent kind, env id and spaces, config hash, library
 version, episode count), and loading checks all of it.
+
+Every agent kind with checkpoints (:class:`~agents.bps.BayesPolicySearchAgent`, the PILCO
+agents of :mod:`agents.pilco`) writes this layout and the fields of :func:`common_fields`; the
+rest of the payload is the kind's own, named by its ``agent`` field, which each kind's loader
+checks first.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import io
 import json
@@ -51,8 +57,10 @@ def set_rng_state(rng: np.random.RandomState, d: dict[str, Any]) -> None:
 
 
 def config_hash(config: Any) -> str:
-    """12 hex digits of the sha256 of a config's canonical JSON."""
-    blob = json.dumps(config.to_dict(), sort_keys=True, default=str)
+    """12 hex digits of the sha256 of a config's canonical JSON (its ``to_dict()``, else the
+    dataclass's fields)."""
+    data = config.to_dict() if hasattr(config, "to_dict") else dataclasses.asdict(config)
+    blob = json.dumps(data, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -112,19 +120,27 @@ def atomic_save(state: Any, path: Path) -> None:
             pass
 
 
-def save_agent(agent: Any, path: Path) -> None:
-    """Write a :class:`~agents.bps.BayesPolicySearchAgent` to ``path``."""
-    policy = agent.policy
+def common_fields(agent: Any, env_id: str, spaces: tuple[int, int]) -> dict[str, Any]:
+    """The fields every agent checkpoint starts with: format, agent kind, library version, env
+    id, spaces ``[S, A]``, config hash and seed."""
     import bayes_policy_search
 
-    state = {
+    return {
         "format": CHECKPOINT_FORMAT,
         "agent": type(agent).__name__,
         "library_version": bayes_policy_search.__version__,
-        "env_id": agent.task.env_id,
-        "spaces": [agent.state_dim, agent.action_dim],
+        "env_id": env_id,
+        "spaces": [int(n) for n in spaces],
         "config_hash": config_hash(agent.config),
         "seed": agent.seed,
+    }
+
+
+def save_agent(agent: Any, path: Path) -> None:
+    """Write a :class:`~agents.bps.BayesPolicySearchAgent` to ``path``."""
+    policy = agent.policy
+    state = {
+        **common_fields(agent, agent.task.env_id, (agent.state_dim, agent.action_dim)),
         "config": agent.config.to_dict(),
         "num_episodes": agent.num_episodes,
         "fit_count": agent.fit_count,
@@ -163,12 +179,60 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return state
 
 
+@contextlib.contextmanager
+def describing(path: Path) -> Iterator[None]:
+    """Rebuilding an agent from ``path``'s state: a missing field or a tensor of the wrong shape
+    (KeyError, RuntimeError, TypeError) becomes a one-line ValueError naming the file."""
+    try:
+        yield
+    except (KeyError, RuntimeError, TypeError) as exc:
+        raise ValueError(
+            f"{path} does not match the agent it describes: {type(exc).__name__}: "
+            f"{(str(exc).splitlines() or [''])[0]}"
+        ) from None
+
+
+def check_spaces(path: Path, saved: Any, spaces: tuple[int, int]) -> None:
+    """ValueError where the checkpoint's ``[S, A]`` are not the env's."""
+    if list(spaces) != list(saved):
+        raise ValueError(f"{path} is for (S, A) = {tuple(saved)}, the env has {tuple(spaces)}")
+
+
+def check_config_hash(path: Path, config: Any, saved: str) -> None:
+    """ValueError where the rebuilt config does not hash to the recorded hash."""
+    if config_hash(config) != saved:
+        raise ValueError(f"{path}: its config does not match its config hash")
+
+
+def check_episodes(
+    path: Path, num_episodes: int, held: int, what: str = "episodes of data"
+) -> None:
+    """ValueError where the recorded episode count is not the ``held`` count of ``what``."""
+    if num_episodes != held:
+        raise ValueError(
+            f"{path}: num_episodes {num_episodes} disagrees with the {held} {what} it holds"
+        )
+
+
+def reopen_logger(agent: Any, env_steps: int, generations: int | None = None) -> None:
+    """Continue a loaded agent's curves: its logger (if any) reopened on
+    ``agent.tensorboard_log`` with the events past the checkpoint dropped on every axis."""
+    if agent.logger is None:
+        return
+    agent.logger.close()
+    agent.logger = Logger(
+        agent.tensorboard_log, purge_step=agent.num_episodes + 1,
+        generation_purge_step=None if generations is None else generations + 1,
+        env_steps_purge_step=env_steps + 1,
+    )  # fmt: skip
+
+
 def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
     """Rebuild an agent saved by :func:`save_agent`."""
     state = read_checkpoint(path)
     if state.get("agent") != cls.__name__:
         raise ValueError(f"{path} is a {state.get('agent')} checkpoint, not {cls.__name__}")
-    try:
+    with describing(path):
         config = BPSConfig.from_dict(state["config"])
         agent = cls(
             env if env is not None else state["env_id"], config, seed=state["seed"], **kwargs
@@ -184,35 +248,17 @@ def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
         agent.rollout_generator.set_state(state["rollout_generator"])
         set_rng_state(agent.action_rng, state["action_rng"])
         agent.history = list(state["history"])
-    except (KeyError, RuntimeError, TypeError) as exc:
-        raise ValueError(
-            f"{path} does not match the agent it describes: {type(exc).__name__}: "
-            f"{(str(exc).splitlines() or [''])[0]}"
-        ) from None
-    if [agent.state_dim, agent.action_dim] != list(state["spaces"]):
-        raise ValueError(
-            f"{path} is for (S, A) = {tuple(state['spaces'])}, the env has "
-            f"{(agent.state_dim, agent.action_dim)}"
-        )
-    if config_hash(agent.config) != state["config_hash"]:
-        raise ValueError(f"{path}: its config does not match its config hash")
-    if agent.num_episodes != agent.world.num_episodes:
-        raise ValueError(
-            f"{path}: num_episodes {agent.num_episodes} disagrees with the "
-            f"{agent.world.num_episodes} episodes of data it holds"
-        )
-    if agent.logger is not None:  # continue the curves: drop events past the checkpoint
-        agent.logger.close()
-        env_steps = sum(len(r) for r in agent.world.data["rew"])
-        agent.logger = Logger(
-            agent.tensorboard_log, purge_step=agent.num_episodes + 1,
-            generation_purge_step=agent.generations + 1, env_steps_purge_step=env_steps + 1,
-        )  # fmt: skip
+    check_spaces(path, state["spaces"], (agent.state_dim, agent.action_dim))
+    check_config_hash(path, agent.config, state["config_hash"])
+    check_episodes(path, agent.num_episodes, agent.world.num_episodes)
+    env_steps = sum(len(r) for r in agent.world.data["rew"])
+    reopen_logger(agent, env_steps, agent.generations)
     return agent
 
 
 def checkpoint(agent: Any, directory: Path) -> Path:
-    """Save to ``directory/checkpoint.pt``; the previous one, if it loads, becomes
+    """Save ``agent`` (any agent whose ``save(path)`` writes a file :func:`read_checkpoint`
+    reads) to ``directory/checkpoint.pt``; the previous one, if it loads, becomes
     ``checkpoint.prev.pt`` (a file that does not load is never rotated over a good one)."""
     directory.mkdir(parents=True, exist_ok=True)
     current, previous = directory / CHECKPOINT_NAME, directory / PREVIOUS_CHECKPOINT_NAME
@@ -225,7 +271,7 @@ def checkpoint(agent: Any, directory: Path) -> Path:
                 os.replace(current, previous)
             except ValueError:
                 pass  # corrupt: overwritten below, the previous good copy stays
-        save_agent(agent, current)
+        agent.save(current)
     return current
 
 

@@ -20,6 +20,7 @@ import math
 import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 import gymnasium
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from agents import persistence
 from agents.pilco_control import RBFController, expected_saturating_cost
 from agents.pilco_gp import SEGaussianProcess
 from bayes_policy_search.envs.registry import check_env_spaces
@@ -190,8 +192,7 @@ class PILCOBaseAgent:
         self.device = as_device(device)
         if self.device.type != "cpu":  # never ignore the argument: say so
             raise ValueError(
-                f"{type(self).__name__} runs on the CPU only (device={device!r}); pass "
-                f"device='cpu'"
+                f"{type(self).__name__} runs on the CPU only (device={device!r}); pass device='cpu'"
             )
         self.target_state, self.cost_weights, self.cost_width = self._cost(
             target_state, cost_weights, cost_width
@@ -209,6 +210,7 @@ class PILCOBaseAgent:
         self.controller = self._new_controller()
         self.num_episodes, self.env_steps = 0, 0
         self.history: list[dict[str, Any]] = []
+        self.tensorboard_log = tensorboard_log
         self.logger = Logger(tensorboard_log) if tensorboard_log is not None else None
 
     # ------------------------------------------------------------------ set-up
@@ -307,14 +309,19 @@ class PILCOBaseAgent:
         self.Y = torch.cat([self.Y, s2 - s])
         self.x0 = torch.cat([self.x0, s[:1]])
 
-    def learn(self, episodes: int | None = None) -> PILCOBaseAgent:
+    def learn(
+        self, episodes: int | None = None, *, checkpoint_dir: str | os.PathLike | None = None
+    ) -> PILCOBaseAgent:
         """Run real episodes until ``episodes`` in total (default ``config.episodes``): the
         random ones first, then per episode fit the model, optimise the controller, run it once
-        and evaluate it on the separate evaluation env. Returns self."""
+        and evaluate it on the separate evaluation env. With ``checkpoint_dir``, a checkpoint
+        before the first episode and after every episode (:meth:`checkpoint`). Returns self."""
         c = self.config
         total = c.episodes if episodes is None else int(episodes)
         if total < 1:
             raise ValueError(f"learn: episodes must be >= 1, received {episodes}")
+        if checkpoint_dir is not None and self.num_episodes == 0:
+            self.checkpoint(checkpoint_dir)  # the first (random) episode is resumable too
         while self.num_episodes < total:
             t0 = time.perf_counter()
             episode = self.num_episodes + 1
@@ -352,6 +359,8 @@ class PILCOBaseAgent:
             self.history.append(row)
             if self.logger is not None:
                 self.logger.episode(episode, row, env_steps=self.env_steps)
+            if checkpoint_dir is not None:
+                self.checkpoint(checkpoint_dir)
         if self.logger is not None:
             self.logger.flush()
         return self
@@ -385,14 +394,14 @@ class PILCOBaseAgent:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike) -> None:
-        """Write a checkpoint of plain tensors and containers (``torch.load(weights_only=True)``
-        reads it): config, cost, controller, model, data, history, generator states."""
-        ckpt = {
-            "format": 1,
-            "agent": type(self).__name__,
-            "env_id": self.env_id,
-            "seed": self.seed,
+        """Write the agent atomically in the checksummed format of :mod:`agents.persistence`
+        (plain tensors and containers, ``torch.load(weights_only=True)`` reads the payload):
+        env id and spaces, config, cost, controller, model, data, history, generator states."""
+        state = {
+            **persistence.common_fields(self, self.env_id, (self.S, self.A)),
             "config": dataclasses.asdict(self.config),
+            "num_episodes": self.num_episodes,
+            "env_steps": self.env_steps,
             "cost": {
                 "target_state": self.target_state,
                 "cost_weights": self.cost_weights,
@@ -402,47 +411,71 @@ class PILCOBaseAgent:
             "model": self._model_state(),
             "data": {"X": self.X, "Y": self.Y, "x0": self.x0},
             "history": [dict(r) for r in self.history],
-            "num_episodes": self.num_episodes,
-            "env_steps": self.env_steps,
-            "generators": [
-                g.get_state()
-                for g in (self._gen_start, self._gen_model, self._gen_policy, self._gen_rollout)
-            ],
+            "generators": [g.get_state() for g in self._generators()],
         }
-        torch.save(ckpt, os.fspath(path))
+        persistence.atomic_save(state, Path(path))
+
+    def _generators(self) -> tuple[torch.Generator, ...]:
+        return self._gen_start, self._gen_model, self._gen_policy, self._gen_rollout
+
+    def checkpoint(self, directory: str | os.PathLike) -> Path:
+        """Save to ``directory/checkpoint.pt``, keeping the previous one as a fallback."""
+        return persistence.checkpoint(self, Path(directory))
 
     @classmethod
     def load(
         cls, path: str | os.PathLike, env: str | gymnasium.Env | None = None, **kwargs: Any
     ) -> PILCOBaseAgent:
-        """Rebuild an agent saved by :meth:`save` (on ``env``, default the saved env id)."""
-        ckpt = torch.load(os.fspath(path), weights_only=True)
-        if not isinstance(ckpt, dict) or ckpt.get("agent") != cls.__name__:
-            found = ckpt.get("agent") if isinstance(ckpt, dict) else type(ckpt).__name__
+        """Rebuild an agent saved by :meth:`save` (on ``env``, default a new env of the saved
+        id). A truncated, corrupt or inconsistent file, another agent kind's, or an env of
+        another id or spaces is a ValueError."""
+        path = Path(path)
+        state = persistence.read_checkpoint(path)
+        if state.get("agent") != cls.__name__:
             raise ValueError(
                 f"{cls.__name__}.load: {os.fspath(path)!r} is not a {cls.__name__} checkpoint "
-                f"(found {found!r}); load it with the class that saved it"
+                f"(found {state.get('agent')!r}); load it with the class that saved it"
             )
-        config = cls.config_class(**ckpt["config"])
-        cost = ckpt["cost"]
-        agent = cls(
-            env if env is not None else ckpt["env_id"],
-            config,
-            seed=ckpt["seed"],
-            target_state=cost["target_state"].numpy(),
-            cost_weights=cost["cost_weights"].numpy(),
-            cost_width=cost["cost_width"],
-            **kwargs,
-        )
-        agent.controller.load_state_dict(ckpt["controller"])
-        agent._load_model_state(ckpt["model"])
-        agent.X, agent.Y, agent.x0 = (ckpt["data"][k] for k in ("X", "Y", "x0"))
-        agent.history = [dict(r) for r in ckpt["history"]]
-        agent.num_episodes, agent.env_steps = ckpt["num_episodes"], ckpt["env_steps"]
-        gens = (agent._gen_start, agent._gen_model, agent._gen_policy, agent._gen_rollout)
-        for g, s in zip(gens, ckpt["generators"]):
-            g.set_state(s)
+        saved_id = state.get("env_id")
+        if env is not None:
+            env_id = get_task(env).env_id if isinstance(env, str) else Task.from_env(env).env_id
+            if env_id != saved_id:
+                raise ValueError(
+                    f"{path} is for {saved_id!r}, received an env of {env_id!r}; pass env=None "
+                    f"(a new env of the saved id) or an env of {saved_id!r}"
+                )
+        with persistence.describing(path):
+            cost = state["cost"]
+            agent = cls(
+                env if env is not None else saved_id,
+                cls.config_class(**state["config"]),
+                seed=state["seed"],
+                target_state=cost["target_state"].numpy(),
+                cost_weights=cost["cost_weights"].numpy(),
+                cost_width=cost["cost_width"],
+                **kwargs,
+            )
+            agent.controller.load_state_dict(state["controller"])
+            agent._load_model_state(state["model"])
+            agent.X, agent.Y, agent.x0 = (state["data"][k] for k in ("X", "Y", "x0"))
+            agent.history = [dict(r) for r in state["history"]]
+            agent.num_episodes = int(state["num_episodes"])
+            agent.env_steps = int(state["env_steps"])
+            for g, g_state in zip(agent._generators(), state["generators"]):
+                g.set_state(g_state)
+            spaces = state["spaces"]
+        persistence.check_spaces(path, spaces, (agent.S, agent.A))
+        persistence.check_config_hash(path, agent.config, state["config_hash"])
+        persistence.check_episodes(path, agent.num_episodes, agent.x0.shape[0])
+        persistence.check_episodes(path, agent.num_episodes, len(agent.history), "history rows")
+        persistence.reopen_logger(agent, agent.env_steps)
         return agent
+
+    @classmethod
+    def resume(cls, directory: str | os.PathLike, **kwargs: Any) -> PILCOBaseAgent:
+        """Load the newest readable checkpoint in ``directory`` (``checkpoint.pt``, else
+        ``checkpoint.prev.pt`` with a RuntimeWarning naming it); ``kwargs`` go to :meth:`load`."""
+        return persistence.resume(cls, Path(directory), **kwargs)
 
 
 class PILCOAgent(PILCOBaseAgent):

@@ -3,9 +3,10 @@
     python scripts/train.py --env Pendulum-v1
     python scripts/train.py --env MountainCarContinuous-v0 --episodes 3 --reward known
 
-Each run gets its own directory ``{logdir}/{env}__bps__{seed}__{time}`` with ``config.json``,
-the TensorBoard events (``tensorboard --logdir runs``) and the final agent ``agent.pt``, which
-is reloaded and evaluated once at the end to prove the checkpoint.
+Each run gets its own directory ``{logdir}/{env}__{agent}__{seed}__{time}`` with
+``config.json``, the TensorBoard events (``tensorboard --logdir runs``) and the final agent
+``agent.pt``, which is reloaded and evaluated once at the end to prove the checkpoint. Runs of
+bps, pilco and deep_pilco checkpoint after every episode and continue with ``--resume``.
 """
 
 from __future__ import annotations
@@ -47,8 +48,9 @@ SCRIPT_FLAGS = """script flags (every other flag is a field of the agent's confi
   --device DEV        cpu or cuda (default cpu)
   --threads N         torch CPU threads (default 1; on small shared machines 2 threads
                       were seen to run much slower, BENCHMARKS.md)
-  --resume RUN_DIR    continue the run in RUN_DIR from its last checkpoint (with its own
-                      config; only --episodes, to extend it, --quiet and --threads apply)
+  --resume RUN_DIR    continue the bps, pilco or deep_pilco run in RUN_DIR from its last
+                      checkpoint (with its own config and agent kind; only --episodes, to
+                      extend it, --quiet and --threads apply)
   --quiet             no console progress
 """
 
@@ -94,6 +96,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
 
         pilco = args.agent == "pilco"
         default = (pilco_config if pilco else deep_pilco_config)(args.env)
+        if args.episodes is not None:  # in the config, so that a resumed run keeps it
+            default = dataclasses.replace(default, episodes=args.episodes)
         cls = PILCOConfig if pilco else DeepPILCOConfig
     else:
         default = thesis_config(args.env)
@@ -171,8 +175,9 @@ def _terminate(signum, frame):  # SIGTERM: stop like Ctrl-C; the last checkpoint
 def finish(agent, run_dir: Path, t0: float, quiet: bool) -> int:
     path = run_dir / "agent.pt"
     agent.save(path)
-    reloaded = BayesPolicySearchAgent.load(path)
-    res = evaluate(reloaded, reloaded.env, episodes=max(1, agent.config.eval_episodes))
+    reloaded = type(agent).load(path)
+    env = getattr(reloaded, "eval_env", reloaded.env)  # the PILCO agents' separate one
+    res = evaluate(reloaded, env, episodes=max(1, agent.config.eval_episodes))
     summary = {
         "run_dir": os.fspath(run_dir),
         "episodes": agent.num_episodes,
@@ -189,15 +194,26 @@ def finish(agent, run_dir: Path, t0: float, quiet: bool) -> int:
     return 0
 
 
+def resumable_kinds() -> dict[str, type]:
+    """The agent classes ``--resume`` continues, by the ``agent`` field of their checkpoints."""
+    from agents.deep_pilco import DeepPILCOAgent
+    from agents.pilco import PILCOAgent
+
+    return {cls.__name__: cls for cls in (BayesPolicySearchAgent, PILCOAgent, DeepPILCOAgent)}
+
+
 def resume(args: argparse.Namespace, t0: float) -> int:
     run_dir = Path(args.resume)
     if run_dir.is_file():
         raise SystemExit(f"error: --resume takes the run directory, not a file: {run_dir.parent}")
     config_file = run_dir / "config.json"
     run_env = json.loads(config_file.read_text()).get("env_id") if config_file.is_file() else None
+    kinds = resumable_kinds()
+    kind = None  # the agent class of the newest readable checkpoint
     for name in (persistence.CHECKPOINT_NAME, persistence.PREVIOUS_CHECKPOINT_NAME):
         try:
-            ckpt_env = persistence.read_checkpoint(run_dir / name)["env_id"]
+            state = persistence.read_checkpoint(run_dir / name)
+            ckpt_env, ckpt_agent = state["env_id"], state["agent"]
         except (ValueError, FileNotFoundError, KeyError):
             continue
         if run_env is not None and ckpt_env != run_env:
@@ -205,10 +221,21 @@ def resume(args: argparse.Namespace, t0: float) -> int:
                 f"error: {run_dir} is a run of {run_env}, but its {name} is of {ckpt_env}: "
                 f"not resuming"
             )
+        if ckpt_agent not in kinds:
+            raise SystemExit(
+                f"error: {run_dir / name} is a {ckpt_agent} checkpoint; --resume continues "
+                f"{', '.join(kinds)} runs"
+            )
+        if kind is not None and kinds[ckpt_agent] is not kind:
+            raise SystemExit(
+                f"error: {run_dir}'s checkpoints are of {kind.__name__} and {ckpt_agent}: "
+                f"not resuming"
+            )
+        kind = kinds[ckpt_agent]
+    kind = kind or BayesPolicySearchAgent  # nothing readable: its resume says why
+    extra = {"callback": make_progress(args.quiet, t0)} if kind is BayesPolicySearchAgent else {}
     try:
-        agent = BayesPolicySearchAgent.resume(
-            run_dir, tensorboard_log=run_dir, callback=make_progress(args.quiet, t0)
-        )
+        agent = kind.resume(run_dir, tensorboard_log=run_dir, **extra)
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"error: {exc}") from None
     if not args.quiet:
@@ -302,15 +329,6 @@ def main(argv: list[str] | None = None) -> int:
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(agent.config), indent=2))
     if not args.quiet:
         print(f"run dir {run_dir}", flush=True)
-    if args.agent in ("pilco", "deep_pilco"):
-        agent.learn(args.episodes)
-        path = run_dir / "agent.pt"
-        agent.save(path)
-        reloaded = type(agent).load(path)
-        res = evaluate(reloaded, reloaded.eval_env, episodes=max(1, config.eval_episodes))
-        if not args.quiet:
-            print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
-        return 0
     if args.agent == "ddpg":
         agent.learn(episodes=args.episodes)
         path = run_dir / "agent.zip"

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 import gymnasium
 import numpy as np
 import pytest
 import torch
 
 import agents.pilco as pilco_module
+from agents import persistence
 from agents.deep_pilco import (
     DeepPILCOAgent,
     DeepPILCOConfig,
@@ -16,6 +20,7 @@ from agents.deep_pilco import (
     particle_rollout,
 )
 from agents.pilco_control import RBFController, saturating_cost
+from tests.test_pilco import assert_same_run
 
 F64 = torch.float64
 
@@ -143,7 +148,7 @@ def test_predict_shapes(trained):
 def test_save_load_round_trip(trained, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     trained.save("x.pt")
-    torch.load("x.pt", weights_only=True)
+    assert persistence.read_checkpoint(Path("x.pt"))["agent"] == "DeepPILCOAgent"
     loaded = DeepPILCOAgent.load("x.pt")
     obs = np.random.default_rng(0).normal(size=(9, 3))
     assert np.array_equal(trained.predict(obs)[0], loaded.predict(obs)[0])
@@ -163,6 +168,22 @@ def test_same_seed_same_result(trained):
     assert [[h.get(k) for k in keys] for h in again.history] == [
         [h.get(k) for k in keys] for h in trained.history
     ]
+
+
+def test_resume_is_bit_identical(tmp_path):
+    """Stopped after 2 of 3 episodes (a fitted network to continue from), resumed and
+    continued: the uninterrupted run, exactly; a truncated newest checkpoint falls back."""
+    small = dataclasses.replace(TINY, episodes=3, eval_episodes=1, max_episode_steps=10)
+    uninterrupted = DeepPILCOAgent("Pendulum-v1", small, seed=0).learn()
+    DeepPILCOAgent("Pendulum-v1", small, seed=0).learn(2, checkpoint_dir=tmp_path)
+    resumed = DeepPILCOAgent.resume(tmp_path).learn(checkpoint_dir=tmp_path)
+    assert_same_run(resumed, uninterrupted)
+    current = tmp_path / "checkpoint.pt"
+    current.write_bytes(current.read_bytes()[:-10])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        DeepPILCOAgent.load(current)
+    with pytest.warns(RuntimeWarning, match=r"checkpoint\.prev\.pt"):
+        assert DeepPILCOAgent.resume(tmp_path).num_episodes == 2
 
 
 def test_bad_input():

@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
 import gymnasium
 import numpy as np
 import pytest
@@ -10,6 +17,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 import agents.pilco as pilco_module
+from agents import persistence
 from agents.pilco import PILCOAgent, PILCOConfig, pilco_config
 from agents.pilco_control import (
     RBFController,
@@ -282,7 +290,9 @@ def test_predict_shapes_and_sb3_surface(trained):
 def test_save_load_round_trip(trained, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     trained.save("x.pt")
-    assert isinstance(torch.load("x.pt", weights_only=True), dict)
+    state = persistence.read_checkpoint(Path("x.pt"))  # checksummed, weights_only payload
+    assert state["agent"] == "PILCOAgent" and state["env_id"] == "Pendulum-v1"
+    assert state["spaces"] == [3, 1] and state["num_episodes"] == len(state["history"]) == 2
     loaded = PILCOAgent.load("x.pt")
     obs = np.random.default_rng(0).normal(size=(7, 3))
     assert np.array_equal(trained.predict(obs)[0], loaded.predict(obs)[0])
@@ -290,9 +300,127 @@ def test_save_load_round_trip(trained, tmp_path, monkeypatch):
     m0, S0 = trained.start_gaussian()
     with torch.no_grad():
         torch.testing.assert_close(loaded.rollout(m0, S0)[0], trained.rollout(m0, S0)[0])
+    other = {"format": persistence.CHECKPOINT_FORMAT, "agent": "Other"}
+    persistence.atomic_save(other, Path("y.pt"))
     with pytest.raises(ValueError, match="not a PILCOAgent checkpoint"):
-        torch.save({"agent": "Other"}, "y.pt")
         PILCOAgent.load("y.pt")
+
+
+def _rewrite(path: Path, change) -> None:
+    state = persistence.read_checkpoint(path)
+    change(state)
+    persistence.atomic_save(state, path)
+
+
+@pytest.mark.parametrize(
+    ("change", "fragment"),
+    [
+        (None, r"corrupt or truncated \(checksum mismatch\)"),
+        (lambda s: s.pop("controller"), "does not match the agent it describes: KeyError"),
+        (lambda s: s.update(num_episodes=5), "num_episodes 5 disagrees with the 2 episodes"),
+        (lambda s: s.update(history=s["history"][:1]), "disagrees with the 1 history rows"),
+        (lambda s: s.update(spaces=[4, 1]), r"is for \(S, A\) = \(4, 1\)"),
+        (lambda s: s.update(config_hash="0" * 12), "does not match its config hash"),
+        (lambda s: s.update(agent="DeepPILCOAgent"), "not a PILCOAgent checkpoint"),
+    ],
+)
+def test_a_truncated_or_inconsistent_file_is_a_one_line_error(trained, tmp_path, change, fragment):
+    path = tmp_path / "x.pt"
+    trained.save(path)
+    if change is None:
+        path.write_bytes(path.read_bytes()[:200])
+    else:
+        _rewrite(path, change)
+    with pytest.raises(ValueError, match=fragment) as exc:
+        PILCOAgent.load(path)
+    assert "\n" not in str(exc.value)
+
+
+def test_load_refuses_an_env_of_another_id(trained, tmp_path):
+    trained.save(tmp_path / "x.pt")
+    with pytest.raises(ValueError, match="is for 'Pendulum-v1', received an env of 'Mountain"):
+        PILCOAgent.load(tmp_path / "x.pt", env="MountainCarContinuous-v0")
+    assert PILCOAgent.load(tmp_path / "x.pt", env=gymnasium.make("Pendulum-v1")).num_episodes == 2
+
+
+SMALL = dataclasses.replace(TINY, episodes=3, eval_episodes=1, max_episode_steps=10)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted() -> PILCOAgent:
+    return PILCOAgent("Pendulum-v1", SMALL, seed=0).learn()
+
+
+def assert_same_run(a, b) -> None:
+    """Two PILCO-family agents with the same history (timings aside), data, controller and
+    model, bit for bit."""
+    keys = sorted({k for h in a.history for k in h if not k.startswith("time/")})
+    assert [[h.get(k) for k in keys] for h in a.history] == [
+        [h.get(k) for k in keys] for h in b.history
+    ]
+    assert torch.equal(a.X, b.X) and torch.equal(a.x0, b.x0)
+    for x, y in zip(a.controller.state_dict().values(), b.controller.state_dict().values()):
+        assert torch.equal(x, y)
+    ma, mb = a._model_state(), b._model_state()
+    assert ma.keys() == mb.keys() and all(torch.equal(ma[k], mb[k]) for k in ma)
+
+
+@pytest.mark.parametrize("stop", [1, 2])
+def test_resume_is_bit_identical(uninterrupted, tmp_path, stop):
+    """Stopped after ``stop`` of 3 episodes (1: before the first fit; 2: with a fitted GP to
+    warm-start from), resumed and continued: the uninterrupted run, exactly."""
+    PILCOAgent("Pendulum-v1", SMALL, seed=0).learn(stop, checkpoint_dir=tmp_path)
+    assert PILCOAgent.load(tmp_path / "checkpoint.prev.pt").num_episodes == stop - 1
+    resumed = PILCOAgent.resume(tmp_path)
+    assert resumed.num_episodes == stop
+    resumed.learn(checkpoint_dir=tmp_path)
+    assert_same_run(resumed, uninterrupted)
+    assert PILCOAgent.load(tmp_path / "checkpoint.pt").num_episodes == 3
+
+
+def test_resume_falls_back_to_the_previous_checkpoint_with_a_warning(tmp_path):
+    PILCOAgent("Pendulum-v1", SMALL, seed=0).learn(2, checkpoint_dir=tmp_path)
+    current = tmp_path / "checkpoint.pt"
+    current.write_bytes(current.read_bytes()[:200])
+    with pytest.warns(RuntimeWarning, match=r"resumed from .*checkpoint\.prev\.pt because"):
+        agent = PILCOAgent.resume(tmp_path)
+    assert agent.num_episodes == 1
+    good_prev = (tmp_path / "checkpoint.prev.pt").read_bytes()
+    agent.checkpoint(tmp_path)  # the corrupt current is overwritten, not rotated
+    assert (tmp_path / "checkpoint.prev.pt").read_bytes() == good_prev
+    current.write_bytes(b"")
+    (tmp_path / "checkpoint.prev.pt").write_bytes(b"")
+    with pytest.raises(ValueError, match="cannot resume from") as exc:
+        PILCOAgent.resume(tmp_path)
+    assert "\n" not in str(exc.value)
+
+
+def test_train_cli_resumes_a_pilco_run(tmp_path):
+    """``--agent pilco`` checkpoints; ``--resume`` picks the class from the checkpoint,
+    continues, and the final agent reloads as a PILCOAgent."""
+    train = [sys.executable, str(Path(__file__).resolve().parents[1] / "scripts" / "train.py")]
+    tiny = ["--horizon", "5", "--basis-functions", "5", "--policy-iterations", "3",
+            "--gp-iterations", "5", "--max-data", "30", "--start-samples", "100",
+            "--eval-episodes", "1", "--max-episode-steps", "10"]  # fmt: skip
+    first = subprocess.run(
+        [*train, "--agent", "pilco", "--episodes", "1", *tiny, "--logdir", str(tmp_path),
+         "--quiet"], capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert PILCOAgent.load(run_dir / "checkpoint.prev.pt").num_episodes == 0
+    one = PILCOAgent.load(run_dir / "agent.pt")
+    resumed = subprocess.run(
+        [*train, "--resume", str(run_dir), "--episodes", "2", "--quiet"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    two = PILCOAgent.load(run_dir / "agent.pt")
+    assert two.num_episodes == 2 and two.history[0] == one.history[0]
+    assert json.loads((run_dir / "summary.json").read_text())["episodes"] == 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the newest checkpoint is the one resumed from
+        assert PILCOAgent.resume(run_dir).num_episodes == 2
 
 
 def test_same_seed_same_result(trained):
