@@ -6,6 +6,7 @@
     python scripts/bench.py scaling --threads 1      # time vs C x P, H, D; docs/scaling.png
     python scripts/bench.py breakdown --threads 1    # where a generation spends its time
     python scripts/bench.py evaluation --threads 1   # evaluation episodes, lockstep vs not
+    python scripts/bench.py pilco --threads 1        # PILCO's exact GP: time against data size
     python scripts/bench.py report                   # BENCHMARKS.md from results/bench/*.md
 
 ``generation`` times the fitness of one CMA-ES population on models fitted to one random
@@ -482,6 +483,63 @@ def bench_evaluation(args: argparse.Namespace) -> None:
         print(f"| {env_id} | {n} x {steps} | {a:.2f} | {b:.2f} | {a / b:.1f}x | {diff:.1e} |")
 
 
+def bench_pilco(args: argparse.Namespace) -> None:
+    """PILCO's cost against its data size N (the GP conditions on at most ``max_data``
+    points): one GP fit (LML, ``gp_iterations`` L-BFGS iterations) and one evaluation of the
+    policy objective with its gradient (the moment-matched rollout of the Pendulum default:
+    B start Gaussians, H steps, M basis functions), on N transitions of random-action
+    Pendulum episodes. An epoch needs one fit and at least ``policy_iterations`` objective
+    evaluations (L-BFGS takes one or more per iteration), so the last column is a lower
+    bound on the time of one epoch's model and policy search."""
+    import gymnasium
+
+    from agents.pilco import PILCOAgent, pilco_config
+    from agents.pilco_gp import SEGaussianProcess
+
+    env_id = "Pendulum-v1"
+    sizes = [50, 100, 150, 300]
+    env = gymnasium.make(env_id)
+    rng = np.random.default_rng(0)
+    X, Y = [], []
+    obs, _ = env.reset(seed=0)
+    while len(X) < max(sizes):
+        a = rng.uniform(-2.0, 2.0, size=1)
+        nxt, _, term, trunc, _ = env.step(a)
+        X.append(np.concatenate([obs, a]))
+        Y.append(nxt - obs)
+        obs = nxt if not (term or trunc) else env.reset(seed=int(rng.integers(1 << 30)))[0]
+    X_all = torch.tensor(np.array(X), dtype=torch.float64)
+    Y_all = torch.tensor(np.array(Y), dtype=torch.float64)
+    c = pilco_config(env_id)
+    print(
+        f"Pendulum-v1 default: B = {c.start_components} start Gaussians, H = {c.horizon}, "
+        f"M = {c.basis_functions}, {c.gp_iterations} GP and {c.policy_iterations} policy "
+        f"L-BFGS iterations; the default max_data is {c.max_data}."
+    )
+    print("")
+    print("| N | GP fit s | objective + gradient ms | epoch lower bound s |")
+    print("|---|---|---|---|")
+    for n in sizes:
+        agent = PILCOAgent(env_id, pilco_config(env_id, max_data=n), seed=0)
+        t0 = time.perf_counter()
+        agent.model = SEGaussianProcess.fit(
+            X_all[:n], Y_all[:n], iterations=c.gp_iterations, max_points=n
+        )
+        fit_s = time.perf_counter() - t0
+        m0, S0 = agent.start_distribution()
+        params = list(agent.controller.parameters())
+
+        def objective_and_gradient(agent=agent, m0=m0, S0=S0, params=params) -> None:
+            for p in params:
+                p.grad = None
+            costs, _, _ = agent.rollout(m0, S0)
+            costs.sum(0).mean().backward()
+
+        t_obj = median_time(objective_and_gradient, repeats=max(1, args.repeats // 2), warmup=1)
+        epoch = fit_s + c.policy_iterations * t_obj
+        print(f"| {n} | {fit_s:.1f} | {1e3 * t_obj:.0f} | {epoch:.0f} |")
+
+
 # BENCHMARKS.md: one section per output file in results/bench/, in this order, each with the
 # command that writes it (``bench.py report`` assembles them; nothing in it is typed by hand)
 SECTIONS = [
@@ -510,6 +568,7 @@ SECTIONS = [
         "evaluation --threads 1",
     ),
     ("scaling", "Time against C x P, H and D (docs/scaling.png)", "scaling --threads 1"),
+    ("pilco", "PILCO: GP fit and policy objective against the data size", "pilco --threads 1"),
 ]
 
 
@@ -544,7 +603,8 @@ def main() -> int:
         return 0
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument(
-        "what", choices=["blr", "generation", "scaling", "breakdown", "memory", "evaluation"]
+        "what",
+        choices=["blr", "generation", "scaling", "breakdown", "memory", "evaluation", "pilco"],
     )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeats", type=int, default=7)
@@ -563,6 +623,7 @@ def main() -> int:
         "breakdown": bench_breakdown,
         "memory": bench_memory,
         "evaluation": bench_evaluation,
+        "pilco": bench_pilco,
     }[args.what](args)
     return 0
 
