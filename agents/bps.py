@@ -31,6 +31,7 @@ from bayes_policy_search.envs import check_env_spaces
 from bayes_policy_search.evaluation import Episode, evaluate, run_episode
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.optim.cmaes import CMAESTrainer
+from bayes_policy_search.parallel import RolloutWorkers, check_shareable
 from bayes_policy_search.policy import MLPPolicy, PopulationPolicy, as_population_policy
 from bayes_policy_search.resources import check_memory
 from bayes_policy_search.search import PolicySearch
@@ -53,6 +54,10 @@ class BayesPolicySearchAgent:
             is refused.
         seed: seeds every random stream of the agent (``bayes_policy_search.seeding``).
         device: where rollouts run ("cpu", "cuda").
+        workers: CPU processes that share each CMA-ES generation's candidates (1: this one
+            only; BENCHMARKS.md has the speed-up); the same results up to the round-off of a
+            split batch (``bayes_policy_search.parallel``), and a rerun with the same workers
+            is exact. The policy, reward_fn and terminal_fn must then be picklable.
         tensorboard_log: a directory for TensorBoard events (None: no logging).
         tensorboard_figures: model pictures after every fit (about 0.5 s per episode);
             None: where matplotlib is installed.
@@ -73,6 +78,7 @@ class BayesPolicySearchAgent:
         *,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        workers: int = 1,
         tensorboard_log: str | os.PathLike | None = None,
         tensorboard_figures: bool | None = None,
         policy: Any = None,
@@ -108,6 +114,10 @@ class BayesPolicySearchAgent:
             gen = self.seeds.torch("policy_init")
             policy = MLPPolicy(S, A, a_low, a_high, belief_dim=K, hidden=c.hidden, generator=gen)
         self.policy: PopulationPolicy = as_population_policy(policy, S, A, K, a_low, a_high)
+        self.workers = as_int("workers", workers, low=1)
+        if self.workers > 1:
+            check_shareable(self.device, self.policy, self.world.reward_fn, self.world.terminal_fn)
+        self._pool: RolloutWorkers | None = None
         self.cmaes = CMAESTrainer(c.cmaes, self.seeds.int("cmaes") % 2**32)
         self.rollout_generator = self.seeds.torch("rollouts")
         self.action_rng = self.seeds.numpy("random_actions")
@@ -213,6 +223,11 @@ class BayesPolicySearchAgent:
             if not c.incumbent_horizon or c.incumbent_horizon == c.horizon
             else self.world.rollout_engine(self.policy, c.incumbent_horizon, self.device)
         )
+        if self.workers > 1:  # the candidates of each generation split over processes
+            self._pool = self._pool or RolloutWorkers(self.workers)
+            shared = self._pool.share(engine)
+            judge = shared if judge is engine else self._pool.share(judge, "judge")
+            engine = shared
         x0 = self.policy.get_flat()
         # before the first policy episode the incumbent is the random initialisation, which
         # no evidence chose, so there is no check
@@ -293,6 +308,12 @@ class BayesPolicySearchAgent:
             self.logger.episode(self.num_episodes, info, env_steps=env_steps)
         if self.callback is not None:
             self.callback("episode", info)
+
+    def close(self) -> None:
+        """Stop the rollout worker processes (``workers > 1``); a later epoch starts new ones."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike) -> None:

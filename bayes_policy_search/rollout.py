@@ -137,6 +137,12 @@ class RolloutEngine:
         # history buffers, reused from one evaluate to the next (one dict per tracked model)
         self._workspace: dict[str, dict] = {"dynamics": {}, "reward": {}}
 
+    def __getstate__(self) -> dict:
+        """Pickled without the history buffers (rebuilt on first use), for worker processes."""
+        state = dict(self.__dict__)
+        state["_workspace"] = {"dynamics": {}, "reward": {}}
+        return state
+
     # ------------------------------------------------------------------ noise
     def draw_noise(self, num_particles: int, generator: torch.Generator) -> RolloutNoise:
         """Standard-normal draws for one generation (common random numbers)."""

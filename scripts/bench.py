@@ -7,6 +7,7 @@
     python scripts/bench.py breakdown --threads 1    # where a generation spends its time
     python scripts/bench.py evaluation --threads 1   # evaluation episodes, lockstep vs not
     python scripts/bench.py pilco --threads 1        # PILCO's exact GP: time against data size
+    python scripts/bench.py workers --threads 1      # a generation over 2 processes vs 1
     python scripts/bench.py report                   # BENCHMARKS.md from results/bench/*.md
 
 ``generation`` times the fitness of one CMA-ES population on models fitted to one random
@@ -258,6 +259,59 @@ def bench_generation(args: argparse.Namespace) -> None:
             f"| {env_id} | {name} | {whole / 1e6:.0f} | {nbytes / 1e6:.0f} | {gbs:.1f} | "
             f"{floor_ms:.1f} |"
         )
+
+
+def bench_workers(args: argparse.Namespace) -> None:
+    """One CMA-ES generation (the thesis settings, belief tracking on) in this process alone
+    against split over ``--workers`` processes (:mod:`bayes_policy_search.parallel`), the
+    same thetas, start states and noise, interleaved."""
+    from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search import kernels, thesis_config
+    from bayes_policy_search.parallel import RolloutWorkers
+
+    kernels.warm_up()
+    pool = RolloutWorkers(args.workers)
+    print(
+        f"| env | C x P x H | 1 process ms / generation | {args.workers} processes ms / "
+        "generation | speed-up | max fitness diff |"
+    )
+    print("|---|---|---|---|---|---|")
+    try:
+        for env_id in args.envs:
+            cfg = thesis_config(env_id, episodes=1, eval_episodes=0)
+            agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
+            agent.world.fit()
+            gen = torch.Generator().manual_seed(1)
+            C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
+            thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
+            s0 = agent.world.sample_start_states(P, agent.rollout_generator)
+            engine = agent.world.rollout_engine(agent.policy, H, agent.device)
+            noise = engine.draw_noise(P, gen)
+            shared = pool.share(engine)
+            variants = {"one": engine, "shared": shared}
+            times: dict[str, list[float]] = {k: [] for k in variants}
+            for e in variants.values():
+                e.evaluate(thetas, s0, noise)  # warm-up (the workers' numba too)
+            for _ in range(args.repeats):
+                for k, e in variants.items():
+                    t0 = time.perf_counter()
+                    e.evaluate(thetas, s0, noise)
+                    times[k].append(time.perf_counter() - t0)
+            diff = float(
+                (
+                    engine.evaluate(thetas, s0, noise).returns
+                    - shared.evaluate(thetas, s0, noise).returns
+                )
+                .abs()
+                .max()
+            )
+            one, two = (1e3 * statistics.median(times[k]) for k in ("one", "shared"))
+            print(
+                f"| {env_id} | {C} x {P} x {H} | {one:.1f} | {two:.1f} | {one / two:.2f}x | "
+                f"{diff:.1e} |"
+            )
+    finally:
+        pool.close()
 
 
 def _peak_rss_of_one_generation(env_id: str, dtype: str, tracking: bool) -> tuple[float, float]:
@@ -568,6 +622,7 @@ SECTIONS = [
         "evaluation --threads 1",
     ),
     ("scaling", "Time against C x P, H and D (docs/scaling.png)", "scaling --threads 1"),
+    ("workers", "One generation split over two processes", "workers --threads 1"),
     ("pilco", "PILCO: GP fit and policy objective against the data size", "pilco --threads 1"),
 ]
 
@@ -604,12 +659,22 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument(
         "what",
-        choices=["blr", "generation", "scaling", "breakdown", "memory", "evaluation", "pilco"],
+        choices=[
+            "blr",
+            "generation",
+            "scaling",
+            "breakdown",
+            "memory",
+            "evaluation",
+            "pilco",
+            "workers",
+        ],
     )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--envs", nargs="+", default=["Pendulum-v1", "MountainCarContinuous-v0"])
     p.add_argument("--reference-candidates", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2, help="processes, for 'workers'")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(
@@ -624,6 +689,7 @@ def main() -> int:
         "memory": bench_memory,
         "evaluation": bench_evaluation,
         "pilco": bench_pilco,
+        "workers": bench_workers,
     }[args.what](args)
     return 0
 

@@ -4,9 +4,10 @@
     python scripts/train.py --env MountainCarContinuous-v0 --episodes 3 --reward known
 
 Each run gets its own directory ``{logdir}/{env}__{agent}__{seed}__{time}`` with
-``config.json``, the TensorBoard events (``tensorboard --logdir runs``) and the final agent
-``agent.pt``, which is reloaded and evaluated once at the end to prove the checkpoint. Runs of
-bps, pilco and deep_pilco checkpoint after every episode and continue with ``--resume``.
+``config.json``, ``run.json`` (threads and workers), the TensorBoard events (``tensorboard
+--logdir runs``) and the final agent ``agent.pt``, which is reloaded and evaluated once at the
+end to prove the checkpoint. Runs of bps, pilco and deep_pilco checkpoint after every episode
+and continue with ``--resume``.
 """
 
 from __future__ import annotations
@@ -47,10 +48,16 @@ SCRIPT_FLAGS = """script flags (every other flag is a field of the agent's confi
   --logdir DIR        parent directory of run directories (default runs)
   --device DEV        cpu or cuda (default cpu)
   --threads N         torch CPU threads (default 1; on small shared machines 2 threads
-                      were seen to run much slower, BENCHMARKS.md)
+                      were seen to run much slower, BENCHMARKS.md); with --resume the
+                      run's own unless given (the same seed, threads and workers give the
+                      same run, bit for bit)
+  --workers N         bps: processes that share each CMA-ES generation's candidates
+                      (default 2 where there are 2 CPUs, else 1; 1.3-1.5x faster on 2
+                      idle cores, BENCHMARKS.md; results differ from 1 process by round-off,
+                      which CMA-ES can amplify); with --resume the run's own unless given
   --resume RUN_DIR    continue the bps, pilco or deep_pilco run in RUN_DIR from its last
                       checkpoint (with its own config and agent kind; only --episodes, to
-                      extend it, --quiet and --threads apply)
+                      extend it, --quiet, --threads and --workers apply)
   --quiet             no console progress
 """
 
@@ -64,10 +71,17 @@ def script_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--logdir", default="runs")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--workers", type=int, default=None)
     p.add_argument("--resume", metavar="RUN_DIR")
     p.add_argument("--quiet", action="store_true")
     return p
+
+
+RUN_FILE = "run.json"
+"""In a run dir: the --threads and --workers it ran with (its results depend on them)."""
+RUN_FLAGS = ("--env", "--agent", "--seed", "--logdir", "--device")
+"""Script flags that describe a run; ``--resume`` takes them from the run and refuses them."""
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
@@ -79,10 +93,13 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
         print(__doc__ + "\n" + SCRIPT_FLAGS)
         rest = ["--help"]
     if args.resume:
-        if rest:
+        given = [a.split("=")[0] for a in argv if a.startswith("-")]
+        fixed = [f for f in given if f in RUN_FLAGS]
+        if rest or fixed:
             raise SystemExit(
-                f"error: --resume continues a run with its own config; {' '.join(rest)} "
-                f"cannot change it (only --episodes, --quiet and --threads apply)"
+                f"error: --resume continues a run with its own config; "
+                f"{' '.join(fixed + rest)} cannot change it (only --episodes, --quiet, "
+                f"--threads and --workers apply)"
             )
         return args, None
     if args.agent == "ddpg":
@@ -233,7 +250,13 @@ def resume(args: argparse.Namespace, t0: float) -> int:
             )
         kind = kinds[ckpt_agent]
     kind = kind or BayesPolicySearchAgent  # nothing readable: its resume says why
-    extra = {"callback": make_progress(args.quiet, t0)} if kind is BayesPolicySearchAgent else {}
+    extra: dict[str, Any] = {}
+    if kind is BayesPolicySearchAgent:
+        extra = {"callback": make_progress(args.quiet, t0), "workers": args.workers}
+    elif args.workers_given and args.workers != 1:
+        raise SystemExit(
+            f"error: --workers applies to bps runs; {run_dir} is a {kind.__name__} run"
+        )
     try:
         agent = kind.resume(run_dir, tensorboard_log=run_dir, **extra)
     except (ValueError, FileNotFoundError) as exc:
@@ -286,8 +309,21 @@ def main(argv: list[str] | None = None) -> int:
         args, config = parse_args(argv)
     except ValueError as exc:  # the config's own validation, one line
         raise SystemExit(f"error: {exc}") from None
-    if args.threads < 1:
-        raise SystemExit(f"error: --threads must be >= 1, received {args.threads}")
+    for flag in ("threads", "workers"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
+            raise SystemExit(f"error: --{flag} must be >= 1, received {getattr(args, flag)}")
+    if args.workers not in (None, 1) and args.agent != "bps" and not args.resume:
+        raise SystemExit(f"error: --workers applies to --agent bps, not {args.agent}")
+    args.workers_given = args.workers is not None
+    # threads and workers decide the round-off, so a resumed run takes its own (run.json)
+    recorded = {}
+    if args.resume and (Path(args.resume) / RUN_FILE).is_file():
+        recorded = json.loads((Path(args.resume) / RUN_FILE).read_text())
+    if args.threads is None:
+        args.threads = int(recorded.get("threads", 1))
+    if args.workers is None:  # a single run: both cores of a laptop (sweeps use 1 each)
+        default = min(2, os.cpu_count() or 1) if args.agent == "bps" else 1
+        args.workers = int(recorded.get("workers", 1 if args.resume else default))
     torch.set_num_threads(args.threads)
     signal.signal(signal.SIGTERM, _terminate)
     t0 = time.perf_counter()
@@ -321,12 +357,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             agent = BayesPolicySearchAgent(
                 args.env, config, seed=args.seed, device=args.device, tensorboard_log=run_dir,
-                callback=progress,
+                callback=progress, workers=args.workers,
             )  # fmt: skip
     except (ValueError, ImportError) as exc:
         shutil.rmtree(run_dir, ignore_errors=True)  # nothing was trained: leave no orphan
         raise SystemExit(f"error: {exc}") from None
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(agent.config), indent=2))
+    (run_dir / RUN_FILE).write_text(json.dumps({"threads": args.threads, "workers": args.workers}))
     if not args.quiet:
         print(f"run dir {run_dir}", flush=True)
     if args.agent == "ddpg":

@@ -188,6 +188,7 @@ def tiny_train_cmd(logdir, episodes=2, generations=2, *extra):
         "--cmaes.generations": generations,
         "--eval-episodes": 1,
         "--logdir": logdir,
+        "--workers": 1,  # one process: the tests run side by side (test_parallel: 2)
     }
     args = [str(x) for kv in flags.items() for x in kv]
     return [sys.executable, str(ROOT / "scripts" / "train.py"), *args, "--quiet", *extra]

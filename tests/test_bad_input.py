@@ -167,14 +167,8 @@ def test_bad_files(tmp_path):
     ],
 )
 def test_cli_bad_input(tmp_path, args, fragment):
-    cmd = [
-        sys.executable,
-        str(ROOT / "scripts" / "train.py"),
-        "--logdir",
-        str(tmp_path),
-        "--quiet",
-        *args,
-    ]
+    logdir = [] if "--resume" in args else ["--logdir", str(tmp_path)]  # --resume refuses it
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *logdir, "--quiet", *args]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and fragment in proc.stderr, proc.stderr
     assert not any(tmp_path.iterdir())  # nothing half-written

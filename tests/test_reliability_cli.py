@@ -73,6 +73,9 @@ def test_resume_refuses_other_flags_and_files(tmp_path):
     run.mkdir()
     line = _error_line(_run(["--resume", str(run), "--env", "X", "--horizon", "5"]))
     assert "cannot change it" in line
+    for flags in (["--env", "X"], ["--agent", "ddpg", "--episodes", "5"], ["--seed=3"]):
+        line = _error_line(_run(["--resume", str(run), *flags]))  # script flags too
+        assert f"{flags[0].split('=')[0]} cannot change it" in line, flags
     (run / "checkpoint.pt").write_bytes(b"x")
     assert "not a file" in _error_line(_run(["--resume", str(run / "checkpoint.pt")]))
     assert "cannot resume" in _error_line(_run(["--resume", str(run)]))
