@@ -60,13 +60,14 @@ def _worker_main(conn: Any, threads: int) -> None:  # pragma: no cover - runs in
             conn.send(("error", f"{type(exc).__name__}: {text}"))
 
 
-def check_shareable(device: torch.device, *objects: Any) -> None:
-    """ValueError (one line) unless rollouts on ``device`` with these objects (the policy,
-    reward and termination functions) can go to worker processes: the CPU, and picklable."""
+def check_shareable(device: torch.device, *objects: Any) -> bytes:
+    """The pickle of ``objects`` (the policy, reward and termination functions, or an engine
+    holding them), or a one-line ValueError where rollouts on ``device`` with them cannot go
+    to worker processes: not the CPU, or not picklable."""
     if torch.device(device).type != "cpu":
         raise ValueError(f"workers > 1 runs rollouts on the CPU; device is {device}: use workers=1")
     try:
-        pickle.dumps(objects)
+        return pickle.dumps(objects[0] if len(objects) == 1 else objects)
     except Exception as exc:
         text = (str(exc).splitlines() or [""])[0]
         raise ValueError(
@@ -131,20 +132,7 @@ class RolloutWorkers:
             ValueError: the engine cannot be pickled (a lambda or a class defined in an
                 interactive session as the policy, reward_fn or terminal_fn).
         """
-        if engine.device.type != "cpu":
-            raise ValueError(
-                f"rollout workers run on the CPU; the engine is on {engine.device} (use "
-                f"workers=1 there)"
-            )
-        try:
-            payload = pickle.dumps(engine)
-        except Exception as exc:
-            text = (str(exc).splitlines() or [""])[0]
-            raise ValueError(
-                f"workers={self.workers} sends the policy, reward_fn and terminal_fn to other "
-                f"processes, but they cannot be pickled ({type(exc).__name__}: {text}); define "
-                f"them at module level, or use workers=1"
-            ) from None
+        payload = check_shareable(engine.device, engine)
         self._send(self._conns, ("engine", key, payload))
         self._collect(self._conns)
         return SharedEngine(engine, self, key)

@@ -357,7 +357,7 @@ def write_figures(
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("real episode")
         ax.set_ylabel("evaluation mean return")
-        ax.set_title(title)
+        ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
