@@ -17,12 +17,10 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium
 import torch
 from torch import Tensor, nn
 
@@ -301,32 +299,9 @@ class DeepPILCOAgent(PILCOBaseAgent):
     config_class = DeepPILCOConfig
     default_configs = DEEP_PILCO_CONFIGS
 
-    def __init__(
-        self,
-        env: str | gymnasium.Env,
-        config: DeepPILCOConfig | None = None,
-        *,
-        seed: int = 0,
-        device: str = "cpu",
-        tensorboard_log: str | os.PathLike | None = None,
-        target_state: Any = None,
-        cost_weights: Any = None,
-        cost_width: float | None = None,
-    ) -> None:
-        super().__init__(
-            env,
-            config,
-            seed=seed,
-            device=device,
-            tensorboard_log=tensorboard_log,
-            target_state=target_state,
-            cost_weights=cost_weights,
-            cost_width=cost_width,
-        )
+    def _new_model(self) -> DropoutBNN:
         c = self.config
-        self.model = DropoutBNN(
-            self.S + self.A, self.S, c.hidden, c.dropout, generator=self._gen_model
-        )
+        return DropoutBNN(self.S + self.A, self.S, c.hidden, c.dropout, generator=self._gen_model)
 
     def _fit_model(self) -> dict[str, float]:
         c = self.config

@@ -143,8 +143,9 @@ class PILCOBaseAgent:
     """What PILCO and deep PILCO share: task and cost resolution, the separate evaluation env,
     the RBF controller, data, the learn loop, the SB3 surface and persistence.
 
-    Subclasses set ``config_class`` and ``default_configs`` and implement :meth:`_fit_model`,
-    :meth:`_optimise_policy`, :meth:`_model_state` and :meth:`_load_model_state`.
+    Subclasses set ``config_class`` and ``default_configs`` and implement :meth:`_new_model`,
+    :meth:`_fit_model`, :meth:`_optimise_policy`, :meth:`_model_state` and
+    :meth:`_load_model_state`.
     """
 
     config_class: ClassVar[type] = PILCOConfig
@@ -212,6 +213,11 @@ class PILCOBaseAgent:
         self.history: list[dict[str, Any]] = []
         self.tensorboard_log = tensorboard_log
         self.logger = Logger(tensorboard_log) if tensorboard_log is not None else None
+        self.model: Any = self._new_model()
+
+    def _new_model(self) -> Any:
+        """The dynamics model before any data (subclasses: None or an untrained network)."""
+        raise NotImplementedError
 
     # ------------------------------------------------------------------ set-up
     def _cost(self, target: Any, weights: Any, width: float | None) -> tuple[Tensor, Tensor, float]:
@@ -492,29 +498,8 @@ class PILCOAgent(PILCOBaseAgent):
     config_class = PILCOConfig
     default_configs = PILCO_CONFIGS
 
-    def __init__(
-        self,
-        env: str | gymnasium.Env,
-        config: PILCOConfig | None = None,
-        *,
-        seed: int = 0,
-        device: str = "cpu",
-        tensorboard_log: str | os.PathLike | None = None,
-        target_state: Any = None,
-        cost_weights: Any = None,
-        cost_width: float | None = None,
-    ) -> None:
-        super().__init__(
-            env,
-            config,
-            seed=seed,
-            device=device,
-            tensorboard_log=tensorboard_log,
-            target_state=target_state,
-            cost_weights=cost_weights,
-            cost_width=cost_width,
-        )
-        self.model: SEGaussianProcess | None = None
+    def _new_model(self) -> SEGaussianProcess | None:
+        return None  # the GP is fitted on the first data
 
     def _fit_model(self) -> dict[str, float]:
         c = self.config
