@@ -103,6 +103,24 @@ def test_predict_checks_its_input(obs, fragment):
     _one_line(exc)
 
 
+def test_a_nan_action_never_reaches_the_belief():
+    """The belief predict carries is updated only with checked observations and actions: a
+    policy that turns NaN is named, and the state keeps its last finite transition."""
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0)).learn()
+    obs = np.array([1.0, 0.0, 0.0])
+    _, state = agent.predict(obs)
+    prev = [t.clone() for t in state.prev]
+    theta = agent.policy.get_flat()
+    agent.policy.set_flat(theta * np.nan)
+    with pytest.raises(ValueError, match="the policy returned a non-finite action") as exc:
+        agent.predict(obs, state)
+    _one_line(exc)
+    assert all(torch.equal(a, b) for a, b in zip(state.prev, prev))
+    agent.policy.set_flat(theta)
+    action, state = agent.predict(obs, state)
+    assert np.isfinite(action).all() and torch.isfinite(agent.world.embed(state.beliefs)).all()
+
+
 def _reward(s, a, s_next):
     return -(s[..., 0] ** 2)
 
