@@ -57,9 +57,12 @@ def set_rng_state(rng: np.random.RandomState, d: dict[str, Any]) -> None:
 
 
 def config_hash(config: Any) -> str:
-    """12 hex digits of the sha256 of a config's canonical JSON (its ``to_dict()``, else the
-    dataclass's fields)."""
-    data = config.to_dict() if hasattr(config, "to_dict") else dataclasses.asdict(config)
+    """12 hex digits of the sha256 of a config's canonical JSON (a dict as it is, else its
+    ``to_dict()``, else the dataclass's fields)."""
+    if isinstance(config, dict):
+        data = config
+    else:
+        data = config.to_dict() if hasattr(config, "to_dict") else dataclasses.asdict(config)
     blob = json.dumps(data, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
@@ -198,8 +201,10 @@ def check_spaces(path: Path, saved: Any, spaces: tuple[int, int]) -> None:
         raise ValueError(f"{path} is for (S, A) = {tuple(saved)}, the env has {tuple(spaces)}")
 
 
-def check_config_hash(path: Path, config: Any, saved: str) -> None:
-    """ValueError where the rebuilt config does not hash to the recorded hash."""
+def check_config_hash(path: Path, config: dict[str, Any], saved: str) -> None:
+    """ValueError where the checkpoint's config (as stored) does not hash to the recorded
+    hash. The stored dict is checked, not the config rebuilt from it: a field added to the
+    config since (with its default) must not make an older checkpoint unreadable."""
     if config_hash(config) != saved:
         raise ValueError(f"{path}: its config does not match its config hash")
 
@@ -249,7 +254,7 @@ def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
         set_rng_state(agent.action_rng, state["action_rng"])
         agent.history = list(state["history"])
     check_spaces(path, state["spaces"], (agent.state_dim, agent.action_dim))
-    check_config_hash(path, agent.config, state["config_hash"])
+    check_config_hash(path, state["config"], state["config_hash"])
     check_episodes(path, agent.num_episodes, agent.world.num_episodes)
     env_steps = sum(len(r) for r in agent.world.data["rew"])
     reopen_logger(agent, env_steps, agent.generations)

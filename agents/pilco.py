@@ -471,7 +471,7 @@ class PILCOBaseAgent:
                 g.set_state(g_state)
             spaces = state["spaces"]
         persistence.check_spaces(path, spaces, (agent.S, agent.A))
-        persistence.check_config_hash(path, agent.config, state["config_hash"])
+        persistence.check_config_hash(path, state["config"], state["config_hash"])
         persistence.check_episodes(path, agent.num_episodes, agent.x0.shape[0])
         persistence.check_episodes(path, agent.num_episodes, len(agent.history), "history rows")
         persistence.reopen_logger(agent, agent.env_steps)

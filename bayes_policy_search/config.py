@@ -108,6 +108,14 @@ class BPSConfig:
     prior, and from then on the reward hyperparameters are fitted by LML (None: keep the
     hand-set ones, as the thesis's seed code). Not in the thesis. On MountainCar, seeds 0-19:
     reach 16 / 20 and stays 11 / 20, against 13 / 20 and 6 / 20 without it (README, Results)"""
+    terminal_reward_scale: float | None = None
+    """the size of the rewards the task pays when an episode ends (MountainCar: 100 at the
+    goal), declared instead of hand-set reward hyperparameters. With it, the learned reward is
+    the LML-fitted model of the rewards of non-terminal steps plus a terminal bonus ``b``
+    paid on the imagined step that ends a particle (``imagined_termination`` must be on):
+    ``b ~ N(0, scale^2)`` a priori, updated by the rewards of the real terminal steps (their
+    residuals from the step model, conjugate Gaussian); each particle draws its own ``b``.
+    None: no terminal bonus (the thesis). Not in the thesis"""
     belief_tracking: bool = True
     """update each particle's posterior at every imagined step (thesis eq. 3.3)"""
     belief_input: bool = True
@@ -187,6 +195,10 @@ class BPSConfig:
             raise ValueError(
                 f"reward_prior_check must be > 0 (predictive standard deviations) or None, "
                 f"received {self.reward_prior_check}"
+            )
+        if self.terminal_reward_scale is not None and self.terminal_reward_scale <= 0:
+            raise ValueError(
+                f"terminal_reward_scale must be > 0 or None, received {self.terminal_reward_scale}"
             )
         if self.noise_std_floor <= 0:
             raise ValueError(f"noise_std_floor must be > 0, received {self.noise_std_floor}")

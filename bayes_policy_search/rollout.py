@@ -33,6 +33,7 @@ class RolloutNoise:
 
     dynamics: Tensor
     reward: Tensor | None
+    terminal: Tensor | None = None  # (P,) draws of each particle's terminal bonus
 
 
 @dataclass
@@ -65,6 +66,9 @@ class RolloutEngine:
         terminal_fn: optional ``(s, a, s') -> bool`` termination of the env (e.g. MountainCar's
             goal): a particle that terminates earns no reward after that step, as the real
             episode would end. None: rollouts never end (the thesis, section 4.2).
+        terminal_bonus: with ``terminal_fn``, ``(mean, variance)`` of a reward paid on the
+            step that ends a particle, each particle drawing its own (``BPSConfig.
+            terminal_reward_scale``; not in the thesis). None: none.
         dtype: of the belief histories (see
             :class:`~bayes_policy_search.belief.TrackedPosterior`); float32 is faster (see
             BENCHMARKS.md). Features, states, means, variances and returns are float64 either way.
@@ -90,6 +94,7 @@ class RolloutEngine:
         state_low: Tensor | None = None,
         state_high: Tensor | None = None,
         terminal_fn: RewardFn | None = None,
+        terminal_bonus: tuple[float, float] | None = None,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
         kernel: str = "auto",
@@ -133,6 +138,12 @@ class RolloutEngine:
         self.state_high = None if state_high is None else torch.as_tensor(state_high).to(**kw)
         self.discounts = [self.gamma**t for t in range(self.horizon)]
         self.terminal_fn = terminal_fn
+        if terminal_bonus is not None and (terminal_fn is None or float(terminal_bonus[1]) < 0):
+            raise ValueError(
+                "terminal_bonus needs a terminal_fn and a (mean, variance >= 0), received "
+                f"{terminal_bonus} with terminal_fn {terminal_fn}"
+            )
+        self.terminal_bonus = terminal_bonus
         self._float64_fallback = False
         # history buffers, reused from one evaluate to the next (one dict per tracked model)
         self._workspace: dict[str, dict] = {"dynamics": {}, "reward": {}}
@@ -157,7 +168,10 @@ class RolloutEngine:
             rew = torch.randn(
                 H, r.num_groups, P, r.targets_per_group, generator=generator, dtype=torch.float64
             )
-        return RolloutNoise(dyn, rew)
+        term = None
+        if self.terminal_bonus is not None:
+            term = torch.randn(P, generator=generator, dtype=torch.float64)
+        return RolloutNoise(dyn, rew, term)
 
     # ------------------------------------------------------------------ evaluate
     @torch.no_grad()
@@ -236,6 +250,12 @@ class RolloutEngine:
         s = start_states.to(**kw).unsqueeze(0).expand(C, P, self.state_dim).reshape(B, -1)
         total = torch.zeros(B, **kw)
         alive = None if self.terminal_fn is None else torch.ones(B, **kw)
+        bonus = None
+        if self.terminal_bonus is not None:
+            if noise.terminal is None or noise.terminal.shape != (P,):
+                raise ValueError("noise.terminal must be (P,) draws: use engine.draw_noise")
+            mean, var = (float(v) for v in self.terminal_bonus)
+            bonus = (mean + var**0.5 * noise.terminal.to(**kw)).repeat(C)  # (B,), as s is laid out
         if record:
             states = [s.reshape(C, P, -1)]
             actions, rewards = [], []
@@ -276,7 +296,10 @@ class RolloutEngine:
                     )
             if alive is not None:  # no reward after the step that ended the episode
                 r = r * alive
-                alive = alive * ~self.terminal_fn(s, a, s_next)
+                ends = alive * self.terminal_fn(s, a, s_next)
+                if bonus is not None:  # paid on the step that ends the particle
+                    r = r + ends * bonus
+                alive = alive - ends
             total += self.discounts[t] * r
             if record:
                 states.append(s_next.reshape(C, P, -1))

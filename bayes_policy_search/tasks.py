@@ -374,6 +374,11 @@ def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
             f"config.imagined_termination=True but no termination function is known for "
             f"{task.env_id!r}: pass terminal_fn=(s, a, s_next) -> bool"
         )
+    if config.terminal_reward_scale is not None and (reward != "learned" or not term):
+        raise ValueError(
+            "terminal_reward_scale is a prior of the learned reward at imagined terminations: "
+            "it needs reward='learned' and imagined_termination=True (or drop it)"
+        )
     inputs = task.reward_inputs if config.reward_inputs == "task" else config.reward_inputs
     return config.replace(
         env_id=task.env_id, reward=reward, imagined_termination=term, reward_inputs=inputs

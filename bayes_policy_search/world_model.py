@@ -8,6 +8,7 @@ Dimension names: S state dim, A action dim, B lockstep episodes, K belief embedd
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -93,6 +94,9 @@ class WorldModel:
             self.embedding = BeliefEmbedding(self.models(), K, gen, include_mean=include)
         self.data: dict[str, list[np.ndarray]] = {k: [] for k in _DATA_KEYS}
         self.fitted = False
+        scale = c.terminal_reward_scale
+        # (mean, variance) of the terminal bonus: its prior until terminal steps are seen
+        self.terminal_bonus = None if scale is None else (0.0, float(scale) ** 2)
 
     # ------------------------------------------------------------------ models and data
     def models(self) -> list[BLRRegressor]:
@@ -158,6 +162,11 @@ class WorldModel:
         out = {"model/dynamics_fit_nll": fit.nll_per_point}
         if self.reward_model is not None:
             xr, y = self.reward_input(x, nxt), rew.unsqueeze(-1)
+            ends = None
+            if c.terminal_reward_scale is not None:  # the step model sees non-terminal steps
+                ends = torch.as_tensor(self.terminal_fn(obs, act, nxt)).bool().reshape(-1)
+                xr_end, rew_end = xr[ends], rew[ends]
+                xr, y, rew = xr[~ends], y[~ends], rew[~ends]
             hand_set = c.reward_prior is not None and not self.prior_rejected
             fit = self.reward_model.fit(
                 xr, y, fit_hyperparameters=not hand_set, iterations=c.fit_iterations
@@ -173,6 +182,14 @@ class WorldModel:
             out["model/reward_fit_nll"] = fit.nll_per_point
             if c.reward_prior is not None:
                 out["model/reward_prior_rejected"] = float(self.prior_rejected)
+            if ends is not None:
+                mean, var = self.reward_model.predict(xr_end)
+                self.terminal_bonus = terminal_bonus_posterior(
+                    rew_end - mean[:, 0], var[:, 0], c.terminal_reward_scale
+                )
+                out["model/terminal_bonus_mean"] = self.terminal_bonus[0]
+                out["model/terminal_bonus_sd"] = math.sqrt(self.terminal_bonus[1])
+                out["model/terminal_steps"] = float(ends.sum())
         self.fitted = True
         return out
 
@@ -231,6 +248,7 @@ class WorldModel:
             track_belief=c.belief_tracking, embedding=self.embedding, state_low=self.state_low,
             state_high=self.state_high,
             terminal_fn=self.terminal_fn if c.imagined_termination else None,
+            terminal_bonus=self.terminal_bonus,
             dtype=torch.float64 if c.rollout_dtype == "float64" else torch.float32, device=device,
         )  # fmt: skip
 
@@ -313,6 +331,7 @@ class WorldModel:
             "embedding": None if self.embedding is None else self.embedding.state_dict(),
             "data": {k: [torch.as_tensor(a) for a in v] for k, v in self.data.items()},
             "fitted": self.fitted,
+            "terminal_bonus": self.terminal_bonus,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -326,6 +345,22 @@ class WorldModel:
             self.embedding.load_state_dict(state["embedding"])
         self.data = {k: [t.numpy() for t in state["data"][k]] for k in _DATA_KEYS}
         self.fitted = bool(state["fitted"])
+        if state.get("terminal_bonus") is not None:
+            self.terminal_bonus = tuple(float(v) for v in state["terminal_bonus"])
+
+
+def terminal_bonus_posterior(
+    residuals: Tensor, variances: Tensor, scale: float
+) -> tuple[float, float]:
+    """Posterior ``(mean, variance)`` of the terminal bonus ``b`` (``config.
+    terminal_reward_scale``; not in the thesis): prior ``N(0, scale^2)``, and each real
+    terminal step's reward residual from the step model ``e_i = b + eps_i``, ``eps_i ~ N(0,
+    v_i)`` with ``v_i`` the step model's predictive variance there (noise included). Conjugate
+    Gaussian: precision ``1 / scale^2 + sum 1 / v_i``, mean ``sum(e_i / v_i) / precision``."""
+    e = residuals.double().reshape(-1)
+    v = variances.double().reshape(-1).clamp_min(1e-12)
+    precision = 1.0 / float(scale) ** 2 + float((1.0 / v).sum())
+    return float((e / v).sum()) / precision, 1.0 / precision
 
 
 class _ActionReplay:
