@@ -113,8 +113,9 @@ class BPSConfig:
     goal), declared instead of hand-set reward hyperparameters. With it, the learned reward is
     the LML-fitted model of the rewards of non-terminal steps plus a terminal bonus ``b``
     paid on the imagined step that ends a particle (``imagined_termination`` must be on):
-    ``b ~ N(0, scale^2)`` a priori, updated by the rewards of the real terminal steps (their
-    residuals from the step model, conjugate Gaussian); each particle draws its own ``b``.
+    ``b ~ N(scale, scale^2)`` a priori (optimistic: an ending not yet seen pays what the task
+    can pay), updated by the rewards of the real terminal steps (their residuals from the step
+    model, conjugate Gaussian); each particle draws its own ``b``.
     None: no terminal bonus (the thesis). Not in the thesis"""
     belief_tracking: bool = True
     """update each particle's posterior at every imagined step (thesis eq. 3.3)"""

@@ -96,7 +96,7 @@ class WorldModel:
         self.fitted = False
         scale = c.terminal_reward_scale
         # (mean, variance) of the terminal bonus: its prior until terminal steps are seen
-        self.terminal_bonus = None if scale is None else (0.0, float(scale) ** 2)
+        self.terminal_bonus = None if scale is None else (float(scale), float(scale) ** 2)
 
     # ------------------------------------------------------------------ models and data
     def models(self) -> list[BLRRegressor]:
@@ -353,14 +353,20 @@ def terminal_bonus_posterior(
     residuals: Tensor, variances: Tensor, scale: float
 ) -> tuple[float, float]:
     """Posterior ``(mean, variance)`` of the terminal bonus ``b`` (``config.
-    terminal_reward_scale``; not in the thesis): prior ``N(0, scale^2)``, and each real
-    terminal step's reward residual from the step model ``e_i = b + eps_i``, ``eps_i ~ N(0,
-    v_i)`` with ``v_i`` the step model's predictive variance there (noise included). Conjugate
-    Gaussian: precision ``1 / scale^2 + sum 1 / v_i``, mean ``sum(e_i / v_i) / precision``."""
+    terminal_reward_scale``; not in the thesis): prior ``N(scale, scale^2)``, optimistic (an
+    ending not yet seen is taken to pay what the task can pay), and each real terminal step's
+    reward residual from the step model ``e_i = b + eps_i``, ``eps_i ~ N(0, v_i)`` with ``v_i``
+    the step model's predictive variance there (noise included). Conjugate Gaussian: precision
+    ``1 / scale^2 + sum 1 / v_i``, mean ``(1 / scale + sum e_i / v_i) / precision``.
+
+    Why optimistic: the fitness is the mean over particles, so a zero-mean prior pays an
+    unseen ending nothing on average, and on MountainCar seed 0 the policy never left the
+    valley (imagined returns about 0 for 8 episodes)."""
     e = residuals.double().reshape(-1)
     v = variances.double().reshape(-1).clamp_min(1e-12)
-    precision = 1.0 / float(scale) ** 2 + float((1.0 / v).sum())
-    return float((e / v).sum()) / precision, 1.0 / precision
+    scale = float(scale)
+    precision = 1.0 / scale**2 + float((1.0 / v).sum())
+    return (1.0 / scale + float((e / v).sum())) / precision, 1.0 / precision
 
 
 class _ActionReplay:

@@ -21,13 +21,13 @@ def test_posterior_equals_one_observation_at_a_time():
     g = torch.Generator().manual_seed(0)
     e = 100 + torch.randn(5, generator=g, dtype=torch.float64)
     v = torch.rand(5, generator=g, dtype=torch.float64) + 0.1
-    mean, var = 0.0, 100.0**2  # the prior
+    mean, var = 100.0, 100.0**2  # the prior: optimistic
     for ei, vi in zip(e.tolist(), v.tolist()):
         k = var / (var + vi)
         mean, var = mean + k * (ei - mean), (1 - k) * var
     got = terminal_bonus_posterior(e, v, 100.0)
     assert got[0] == pytest.approx(mean, rel=1e-12) and got[1] == pytest.approx(var, rel=1e-12)
-    assert terminal_bonus_posterior(e[:0], v[:0], 100.0) == (0.0, 1e4)  # no data: the prior
+    assert terminal_bonus_posterior(e[:0], v[:0], 100.0) == (100.0, 1e4)  # no data: the prior
 
 
 def _mountaincar(**kw):
@@ -73,7 +73,8 @@ def test_the_step_model_leaves_out_terminal_steps_and_the_bonus_learns_them():
     world = agent.world
     before = world.fit()
     assert before["model/terminal_steps"] == 0
-    assert (before["model/terminal_bonus_mean"], before["model/terminal_bonus_sd"]) == (0.0, 100.0)
+    prior = (before["model/terminal_bonus_mean"], before["model/terminal_bonus_sd"])
+    assert prior == (100.0, 100.0)  # optimistic: an ending not yet seen pays the declared size
     # an episode that reaches the goal on its last step: +100 there, -0.1 a^2 elsewhere
     T = 5
     obs = np.stack([np.linspace(0.3, 0.44, T), np.full(T, 0.04)], 1)
