@@ -246,10 +246,13 @@ THESIS_TASKS: dict[str, Task] = {
                 "particles": 7,
                 "features": 50,
                 "reward_features": 50,
-                "imagined_termination": False,  # it made MountainCar worse (issue notes)
-                # the seed code's hand-set reward prior: fitted by LML on do-nothing data the
-                # reward model is sure the unexplored goal pays nothing (DESIGN.md)
-                "reward_prior": {},
+                # particles end at the goal and are paid a learned terminal bonus, optimistic
+                # at the declared reward size until the goal is seen: in place of the seed
+                # code's hand-set reward prior, whose fit extrapolated 170-2200 per step past
+                # the goal (docs/findings.md; experiments mountaincar_defaults at 7d805d3,
+                # mountaincar_terminal_reward, mountaincar_hand_set_prior)
+                "imagined_termination": True,
+                "terminal_reward_scale": 100.0,
             },
         ),
         # The env pays +1 per step; cos(pole angle) is the thesis's shaping (4.2).

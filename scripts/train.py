@@ -59,6 +59,10 @@ SCRIPT_FLAGS = """script flags (every other flag is a field of the agent's confi
                       checkpoint (with its own config and agent kind; only --episodes, to
                       extend it, --quiet, --threads and --workers apply)
   --quiet             no console progress
+
+A task whose reward model is fitted by LML (reward_prior None) takes a hand-set reward prior
+from --reward-prior.lengthscale, .signal-std, .noise-std, .prior-std: any of them turns it on,
+with RewardPrior's defaults for the others.
 """
 
 
@@ -120,6 +124,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
         default = thesis_config(args.env)
         if args.episodes is not None:
             default = default.replace(episodes=args.episodes)
+        if default.reward_prior is None and any(a.startswith("--reward-prior.") for a in rest):
+            default = default.replace(reward_prior={})  # a hand-set prior, from its flags
         cls = BPSConfig
     prog = f"train.py --agent {args.agent} --env {args.env}"
     if "--help" in rest or "-h" in rest:

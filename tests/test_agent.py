@@ -438,10 +438,14 @@ def _add_transition(agent, obs, act, rew, nxt):
     agent.num_episodes += 1
 
 
+HAND_SET = {"reward_prior": {}, "imagined_termination": False, "terminal_reward_scale": None}
+"""MountainCar as before the terminal bonus: the seed code's hand-set reward prior."""
+
+
 def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_prior(tmp_path):
     env_id = "MountainCarContinuous-v0"
     agent = BayesPolicySearchAgent(
-        env_id, tiny(env_id, eval_episodes=0), seed=0
+        env_id, tiny(env_id, eval_episodes=0, **HAND_SET), seed=0
     )  # reward_prior_check=5, the default
     assert agent.config.reward_prior_check == 5.0
     agent.learn(1)  # the random episode: rewards -0.1 a^2, well inside the hand-set prior
@@ -479,7 +483,7 @@ def test_reward_prior_check_switches_to_lml_once_a_reward_rejects_the_hand_set_p
 
     # off (None) keeps the hand-set hyperparameters whatever the data
     agent = BayesPolicySearchAgent(
-        env_id, tiny(env_id, eval_episodes=0, reward_prior_check=None), seed=0
+        env_id, tiny(env_id, eval_episodes=0, reward_prior_check=None, **HAND_SET), seed=0
     )
     agent.learn(1)
     _add_transition(agent, obs[-1], act[-1], 100.0, nxt[-1])
@@ -521,14 +525,19 @@ def test_train_script_flags_are_the_config_fields():
     # every field of the config is a flag, nested ones with their prefix
     import dataclasses
 
-    help_text = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "train.py"), *mc, "--help"],
+    help_text = subprocess.run(  # the nested flags show where the task has a hand-set prior
+        [sys.executable, str(ROOT / "scripts" / "train.py"), *mc, "--reward-prior.noise-std",
+         "1", "--help"],
         capture_output=True, text=True, timeout=120,
     ).stdout  # fmt: skip
     for f in dataclasses.fields(BPSConfig):
         if f.name not in ("cmaes", "reward_prior"):
             assert "--" + f.name.replace("_", "-") in help_text, f.name
     assert "--cmaes.popsize" in help_text and "--reward-prior.lengthscale" in help_text
+    # a task without a hand-set prior (reward_prior None) gets one from its fields' flags
+    assert thesis_config("MountainCarContinuous-v0").reward_prior is None
+    _, cfg = train.parse_args([*mc, "--reward-prior.lengthscale", "2"])
+    assert cfg.reward_prior.lengthscale == 2.0 and cfg.reward_prior.prior_std == 500.0
     with pytest.raises(SystemExit):
         train.parse_args([*mc, "--reward-prior-check", "0"])  # the config's own check
     with pytest.raises(SystemExit):

@@ -50,9 +50,12 @@ def test_terminal_fn_ends_imagined_rollouts_unless_the_config_says_no():
         )
     with pytest.raises(ValueError, match="no termination function is known"):
         BayesPolicySearchAgent(PointMass(), tiny("PointMass", imagined_termination=True))
-    # MountainCar knows its goal but keeps the thesis's endless rollouts by default
+    # MountainCar's settings end particles at its goal (its terminal bonus needs it);
+    # Pendulum, which never terminates, keeps the thesis's endless rollouts
     mc = BayesPolicySearchAgent("MountainCarContinuous-v0", tiny("MountainCarContinuous-v0"))
-    assert mc.config.imagined_termination is False
+    assert mc.config.imagined_termination is True and mc.config.terminal_reward_scale == 100
+    pendulum = BayesPolicySearchAgent("Pendulum-v1", tiny("Pendulum-v1"))
+    assert pendulum.config.imagined_termination is False
 
 
 def test_a_config_for_another_env_is_refused():
