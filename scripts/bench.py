@@ -107,7 +107,7 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
         state = [(ainv.copy(), w0.copy()) for (_, ainv, w0, *_rest) in prep]
         s = s0[p].numpy().copy()
         s_next = s
-        ret = 0.0
+        ret, alive = 0.0, 1.0
         for t in range(H):
             e = None
             if agent.world.embedding is not None:
@@ -159,6 +159,14 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
                     agent.reward_fn(torch.as_tensor(s), torch.as_tensor(a), torch.as_tensor(s_next))
                 )
             )
+            if eng.terminal_fn is not None:  # no reward after the ending step; its bonus
+                ts = [torch.as_tensor(v)[None] for v in (s, a, s_next)]
+                end = alive * float(eng.terminal_fn(*ts)[0])
+                r *= alive
+                if eng.terminal_bonus is not None:
+                    mean, var = eng.terminal_bonus
+                    r += end * (mean + math.sqrt(var) * float(noise.terminal[p]))
+                alive -= end
             ret += agent.config.gamma**t * r
             s = s_next
         total += ret
