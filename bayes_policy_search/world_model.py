@@ -211,8 +211,13 @@ class WorldModel:
             out[f"model/dynamics_nll/{i}"] = float(nll[:, i].mean())
         if self.reward_model is not None:
             rm, _ = self.reward_model.predict(self.reward_input(x, nxt))
+            pred = rm[:, 0]
+            if self.terminal_bonus is not None:  # the terminal step's prediction has the bonus
+                obs, act = x[:, : self.state_dim], x[:, self.state_dim :]
+                ends = torch.as_tensor(self.terminal_fn(obs, act, nxt)).bool().reshape(-1)
+                pred = pred + ends * self.terminal_bonus[0]
             r = torch.as_tensor(ep.rewards)
-            out["model/reward_rmse"] = float((rm[:, 0] - r).pow(2).mean().sqrt())
+            out["model/reward_rmse"] = float((pred - r).pow(2).mean().sqrt())
         return out
 
     def imagine_under_actions(

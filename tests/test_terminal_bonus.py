@@ -108,3 +108,20 @@ def test_config_rules(kwargs, fragment):
         config = thesis_config("MountainCarContinuous-v0", **base)
         BayesPolicySearchAgent("MountainCarContinuous-v0", config)
     assert "\n" not in str(e.value)
+
+
+def test_one_step_reward_error_counts_the_bonus_on_terminal_steps():
+    agent = _mountaincar()
+    world = agent.world
+    world.fit()
+    T = 3
+    obs = np.array([[0.40, 0.04], [0.42, 0.04], [0.44, 0.04]])
+    nxt = np.array([[0.42, 0.04], [0.44, 0.04], [0.46, 0.04]])
+    act = np.ones((T, 1))
+    rew = np.array([-0.1, -0.1, 99.9])
+    ep = Episode(float(rew.sum()), T, obs, act, rew, nxt, True)
+    x = torch.as_tensor(np.concatenate([obs, act], -1))
+    mean, _ = world.reward_model.predict(world.reward_input(x, torch.as_tensor(nxt)))
+    pred = mean[:, 0] + torch.tensor([0.0, 0.0, world.terminal_bonus[0]])
+    want = float((pred - torch.as_tensor(rew)).pow(2).mean().sqrt())
+    assert world.one_step_error(ep)["model/reward_rmse"] == pytest.approx(want, rel=1e-12)
