@@ -75,23 +75,32 @@ def deferred_signals() -> Iterator[None]:
     """SIGINT and SIGTERM held back until the block ends, then delivered (Ctrl-C, ``kill``).
 
     A checkpoint write is a critical section: an interrupt inside it would leave the rotation
-    half done (only the previous checkpoint on disk). The signals are blocked with
-    ``pthread_sigmask`` and the old mask restored on exit, so a signal that came during the
-    block is handled right after it, by whatever handler the process has (KeyboardInterrupt by
-    default). The mask is the calling thread's only and is always restored: no state is left
-    changed. Where the platform has no ``pthread_sigmask`` or this is not the main thread
-    (Python handles signals there only), the block runs as is.
+    half done (only the previous checkpoint on disk). For the block, a handler that only
+    records the signal stands in for each one's handler; on exit the handlers are put back
+    and a signal that came is raised again, so whatever handler the process has
+    (KeyboardInterrupt by default) handles it right after the write. Python runs signal
+    handlers in the main thread whichever thread the OS delivered to (a TensorBoard writer's,
+    a worker pool's), so this holds with other threads running; an OS signal mask would not.
+    Nothing stays changed. Outside the main thread, or where a handler was not set from
+    Python, the block runs as is.
     """
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not (
-        threading.main_thread()
-    ):
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED)
+    old = {sig: signal.getsignal(sig) for sig in _DEFERRED}
+    if any(h is None for h in old.values()):
+        yield
+        return
+    pending: list[int] = []
+    for sig in _DEFERRED:
+        signal.signal(sig, lambda signum, frame: pending.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(pending):  # each once, in order of arrival
+            signal.raise_signal(sig)
 
 
 def _write(path: Path, data: bytes) -> None:

@@ -166,8 +166,13 @@ def test_a_signal_during_a_checkpoint_write_waits_until_the_write_is_done(
             raise KeyboardInterrupt
 
         signal.signal(sig, _interrupt)
+    import threading
+
     agent = _run(tmp_path, 1)
     write, sent = persistence._write, []
+    idle = threading.Event()  # another thread, as TensorBoard's writer: the OS may signal it
+    other = threading.Thread(target=idle.wait, daemon=True)
+    other.start()
 
     def signal_mid_write(path, data):
         os.kill(os.getpid(), sig)  # arrives while the file is being written
@@ -180,6 +185,7 @@ def test_a_signal_during_a_checkpoint_write_waits_until_the_write_is_done(
             agent.learn(2, checkpoint_dir=tmp_path)
     finally:
         signal.signal(sig, old_handler)
+        idle.set()
     monkeypatch.undo()
     assert sent == ["checkpoint.pt.tmp"]  # the interrupt came in the first write of episode 2
     assert BayesPolicySearchAgent.load(tmp_path / "checkpoint.pt").num_episodes == 2
