@@ -190,9 +190,23 @@ def stream_bandwidth(nbytes: int, dtype: torch.dtype, repeats: int) -> float:
     return nbytes / median_time(lambda: x.sum(), repeats) / 1e9
 
 
-def bench_generation(args: argparse.Namespace) -> None:
+def fitted_population(env_id: str, **overrides):
+    """An agent of ``env_id``'s thesis settings (with ``overrides``) fitted on one random
+    episode, a generator, one CMA-ES population of random weights and start states."""
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search import kernels, thesis_config
+    from bayes_policy_search import thesis_config
+
+    cfg = thesis_config(env_id, episodes=1, eval_episodes=0, **overrides)
+    agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
+    agent.world.fit()
+    gen = torch.Generator().manual_seed(1)
+    C, P = cfg.cmaes.popsize, cfg.particles
+    thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
+    return agent, gen, thetas, agent.world.sample_start_states(P, agent.rollout_generator)
+
+
+def bench_generation(args: argparse.Namespace) -> None:
+    from bayes_policy_search import kernels
 
     kernels.warm_up()  # numba compiles on first use; not inside a timed generation
     print(
@@ -204,13 +218,9 @@ def bench_generation(args: argparse.Namespace) -> None:
     floors = []
     for env_id in args.envs:
         for tracking in (True, False):
-            cfg = thesis_config(env_id, episodes=1, eval_episodes=0, belief_tracking=tracking)
-            agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
-            agent.world.fit()
-            gen = torch.Generator().manual_seed(1)
+            agent, gen, thetas, s0 = fitted_population(env_id, belief_tracking=tracking)
+            cfg = agent.config
             C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
-            thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
-            s0 = agent.world.sample_start_states(P, agent.rollout_generator)
             # with tracking off there is no history, so no kernel to choose
             kernel_names = ("fused", "torch") if tracking else ("-",)
             engines = {}
@@ -273,8 +283,7 @@ def bench_workers(args: argparse.Namespace) -> None:
     """One CMA-ES generation (the thesis settings, belief tracking on) in this process alone
     against split over ``--workers`` processes (:mod:`bayes_policy_search.parallel`), the
     same thetas, start states and noise, interleaved."""
-    from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search import kernels, thesis_config
+    from bayes_policy_search import kernels
     from bayes_policy_search.parallel import RolloutWorkers
 
     kernels.warm_up()
@@ -286,13 +295,9 @@ def bench_workers(args: argparse.Namespace) -> None:
     print("|---|---|---|---|---|---|")
     try:
         for env_id in args.envs:
-            cfg = thesis_config(env_id, episodes=1, eval_episodes=0)
-            agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
-            agent.world.fit()
-            gen = torch.Generator().manual_seed(1)
+            agent, gen, thetas, s0 = fitted_population(env_id)
+            cfg = agent.config
             C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
-            thetas = torch.randn(C, agent.policy.num_params, generator=gen, dtype=torch.float64)
-            s0 = agent.world.sample_start_states(P, agent.rollout_generator)
             engine = agent.world.rollout_engine(agent.policy, H, agent.device)
             noise = engine.draw_noise(P, gen)
             shared = pool.share(engine)
