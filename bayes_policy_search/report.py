@@ -37,6 +37,7 @@ from __future__ import annotations
 import os
 import re
 import statistics
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -357,7 +358,8 @@ def write_figures(
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("real episode")
         ax.set_ylabel("evaluation mean return")
-        ax.set_title(title, fontsize=9)
+        wrapped = "\n".join(textwrap.fill(line, 90) for line in title.splitlines())
+        ax.set_title(wrapped, fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
