@@ -106,8 +106,8 @@ class BPSConfig:
     """with a ``reward_prior``: once an observed reward lies more than this many predictive
     standard deviations from the hand-set model fitted on all data, the data have rejected the
     prior, and from then on the reward hyperparameters are fitted by LML (None: keep the
-    hand-set ones, as the thesis's seed code). Not in the thesis. On MountainCar, seeds 0-19:
-    reach 16 / 20 and stays 11 / 20, against 13 / 20 and 6 / 20 without it (README, Results)"""
+    hand-set ones, as the thesis's seed code). Not in the thesis; MountainCar used it until the
+    terminal bonus replaced its hand-set prior (docs/findings.md)"""
     terminal_reward_scale: float | None = None
     """the size of the rewards the task pays when an episode ends (MountainCar: 100 at the
     goal), declared instead of hand-set reward hyperparameters. With it, the learned reward is
