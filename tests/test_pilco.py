@@ -32,6 +32,7 @@ from agents.pilco_gp import (
     se_moment_match,
     select_subset,
 )
+from tests.test_reliability_checkpoint import _rewrite  # the checkpoint editor both use
 
 F64 = torch.float64
 MC = 100_000
@@ -304,12 +305,6 @@ def test_save_load_round_trip(trained, tmp_path, monkeypatch):
     persistence.atomic_save(other, Path("y.pt"))
     with pytest.raises(ValueError, match="not a PILCOAgent checkpoint"):
         PILCOAgent.load("y.pt")
-
-
-def _rewrite(path: Path, change) -> None:
-    state = persistence.read_checkpoint(path)
-    change(state)
-    persistence.atomic_save(state, path)
 
 
 @pytest.mark.parametrize(
