@@ -224,7 +224,13 @@ THESIS_TASKS: dict[str, Task] = {
             settings={
                 "horizon": 35,
                 "particles": 30,
-                "features": 50,
+                # Thesis ambiguity: 4.1.3 says 50 SE features per dynamics output, and also that
+                # the dynamics model "remain[s] unchanged" from 4.1.2's, which is one BLR model
+                # of the next state with 256 features. We take 4.1.2's model: with it episode 3
+                # reached -200 more often in the probes (docs/findings.md; experiments
+                # pendulum_no_tracking_features_200, pendulum_defaults at 7d805d3 for 50)
+                "features": 256,
+                "shared_covariance": True,
                 "reward_features": 150,
                 "incumbent_horizon": 200,  # the episode length: the check sees past H
                 "restarts": 1,  # a second search from fresh weights per epoch
