@@ -225,12 +225,11 @@ THESIS_TASKS: dict[str, Task] = {
                 "horizon": 35,
                 "particles": 30,
                 # Thesis ambiguity: 4.1.3 says 50 SE features per dynamics output, and also that
-                # the dynamics model "remain[s] unchanged" from 4.1.2's, which is one BLR model
-                # of the next state with 256 features. We take 4.1.2's model: with it episode 3
-                # reached -200 more often in the probes (docs/findings.md; experiments
-                # pendulum_no_tracking_features_200, pendulum_defaults at 7d805d3 for 50)
-                "features": 256,
-                "shared_covariance": True,
+                # the dynamics model "remain[s] unchanged" from 4.1.2's, one BLR model of the next
+                # state with 256 features. We keep 50 per output: 4.1.2's model (features=256,
+                # shared_covariance=True) scored no better at 1.6x the cost per generation
+                # (docs/findings.md; pendulum_defaults at cc7ef8c against 7d805d3)
+                "features": 50,
                 "reward_features": 150,
                 "incumbent_horizon": 200,  # the episode length: the check sees past H
                 "restarts": 1,  # a second search from fresh weights per epoch
