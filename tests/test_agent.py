@@ -295,9 +295,8 @@ def test_refit_keeps_the_policy_that_ran():
 def _judged_agent():
     """A Pendulum agent fitted to its random episode, set up for the incumbent check."""
     config = tiny(
-        reward="known", features=20, shared_covariance=False, eval_particles=60,
-        keep_incumbent=True, incumbent_horizon=30,
-    )  # a model on which the two test policies' returns differ (the premise below)
+        reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30
+    )
     agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0)
     agent.learn(1)
     agent.world.fit()
