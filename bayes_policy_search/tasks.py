@@ -227,7 +227,7 @@ THESIS_TASKS: dict[str, Task] = {
                 # Thesis ambiguity: 4.1.3 says 50 SE features per dynamics output, and also that
                 # the dynamics model "remain[s] unchanged" from 4.1.2's, one BLR model of the next
                 # state with 256 features. We keep 50 per output: 4.1.2's model (features=256,
-                # shared_covariance=True) scored no better at 1.6x the cost per generation
+                # shared_covariance=True) scored no better on seeds 0-9 and costs more per step
                 # (docs/findings.md; pendulum_defaults at cc7ef8c against 7d805d3)
                 "features": 50,
                 "reward_features": 150,
