@@ -9,6 +9,7 @@ Thread counts are set only inside the worker processes it starts.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import multiprocessing
 import os
@@ -262,7 +263,8 @@ def run_experiment(
         The rows of the requested seeds (reused and new), sorted by seed.
 
     Raises:
-        ExperimentMismatchError: stored rows of another commit or config and not ``rerun``.
+        ExperimentMismatchError: stored rows of another commit or config and not ``rerun``, or
+            another run of the same experiment holds its lock (``.NAME.lock`` in results_dir).
         ValueError: bad ``workers``/``backend`` or a bad spec override (before any run).
         RuntimeError: some seeds failed (the rows of the others are stored).
     """
@@ -284,6 +286,36 @@ def run_experiment(
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     path = results_dir / f"{spec.name}.jsonl"
+    # one run per experiment at a time: two would each run the missing seeds and append both
+    lock = (results_dir / f".{spec.name}.lock").open("w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        raise ExperimentMismatchError(
+            f"another run of experiment {spec.name!r} is writing {path}; wait for it to finish"
+        ) from None
+    try:
+        return _run_locked(
+            spec, path, results_dir, seeds, workers, backend, rerun, on_row, commit, sha
+        )
+    finally:
+        lock.close()
+
+
+def _run_locked(
+    spec: ExperimentSpec,
+    path: Path,
+    results_dir: Path,
+    seeds: list[int],
+    workers: int,
+    backend: str,
+    rerun: bool,
+    on_row: Callable[[dict[str, Any], bool], None] | None,
+    commit: str,
+    sha: str,
+) -> list[dict[str, Any]]:
+    """:func:`run_experiment` once it holds the experiment's lock."""
     rows = read_rows(path)
     stale = [r for r in rows if not _matches(r, commit, sha)]
     if stale:

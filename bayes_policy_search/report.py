@@ -102,6 +102,12 @@ def collect_rows(
         if not rows:
             skipped.append(path)
             continue
+        seeds = [int(r["seed"]) for r in rows]
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        if twice:  # e.g. two runs of one experiment at once: counts would include both
+            raise ValueError(
+                f"{path} holds more than one row of seed(s) {twice}; keep one row per seed"
+            )
         by_name[path.stem] = sorted(rows, key=lambda r: int(r["seed"]))
     return by_name, skipped
 

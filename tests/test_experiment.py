@@ -239,6 +239,24 @@ def test_other_commit_refused_unless_rerun(smoke_results, tmp_path):
     assert read_rows(tmp_path / "smoke.0123456789ab.jsonl") == [old[1]]
 
 
+def test_a_second_run_of_one_experiment_is_refused_and_duplicates_are_not_counted(
+    smoke_results, tmp_path
+):
+    import fcntl
+
+    spec, results, rows, _ = smoke_results
+    shutil.copy(results / "smoke.jsonl", tmp_path / "smoke.jsonl")
+    with (tmp_path / ".smoke.lock").open("w") as held:  # another run holds the lock
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(ExperimentMismatchError, match="another run of experiment 'smoke'"):
+            run_experiment(spec, tmp_path, workers=1)
+    assert run_experiment(spec, tmp_path, workers=1) == rows  # released: runs (reuses) again
+    # two runs that did write the same seed twice: the report refuses to count both
+    (tmp_path / "smoke.jsonl").write_text("".join(json.dumps(r) + "\n" for r in [*rows, rows[1]]))
+    with pytest.raises(ValueError, match=r"more than one row of seed\(s\) \[1\]"):
+        collect_rows(tmp_path)
+
+
 def test_cli_status_and_bad_workers(smoke_results):
     _, results, _, _ = smoke_results
     cli = [sys.executable, str(ROOT / "scripts" / "experiment.py"), "--results", str(results)]
