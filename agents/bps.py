@@ -206,6 +206,7 @@ class BayesPolicySearchAgent:
             seed=seed,
             max_steps=self.config.max_episode_steps,
             random_actions=self.action_rng,
+            hold=self.config.random_action_hold,
         )
         self._add_episode(ep, {"time/episode_s": time.perf_counter() - t0})
 

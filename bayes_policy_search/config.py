@@ -49,6 +49,9 @@ class BPSConfig:
     """real episodes in total, the random ones included"""
     random_episodes: int = 1
     """episodes with uniformly random actions before the first fit (Algorithm 2, line 1)"""
+    random_action_hold: int = 1
+    """steps each uniformly random action of those episodes is held for (1: a fresh draw every
+    step, the thesis); held actions push the system further from its reset states"""
     max_episode_steps: int | None = None
     """cap on the steps of a real episode (None: the env's own limit)"""
     horizon: int = 35
@@ -172,7 +175,7 @@ class BPSConfig:
             )
         check_fields(self)  # types: bools are bools, ints ints, floats finite
         lows = {
-            "episodes": 1, "random_episodes": 1, "horizon": 1, "particles": 1, "features": 1,
+            "episodes": 1, "random_episodes": 1, "random_action_hold": 1, "horizon": 1, "particles": 1, "features": 1,
             "reward_features": 1, "fit_iterations": 0, "eval_episodes": 0, "eval_particles": 1,
             "restarts": 0, "max_episode_steps": 1, "incumbent_horizon": 1, "belief_dim": 1,
         }  # fmt: skip

@@ -50,9 +50,12 @@ def run_episode(
     seed: int | None,
     max_steps: int | None = None,
     random_actions: np.random.RandomState | None = None,
+    hold: int = 1,
 ) -> Episode:
     """Run one episode: ``agent.predict`` (or uniform random actions when ``random_actions`` is
-    given) until termination, truncation or ``max_steps``."""
+    given, each held for ``hold`` steps) until termination, truncation or ``max_steps``."""
+    if isinstance(hold, bool) or not isinstance(hold, int) or hold < 1:
+        raise ValueError(f"hold must be an integer >= 1 (steps per random action), received {hold}")
     obs, _ = env.reset(seed=seed)
     obs = np.asarray(obs, dtype=np.float64)
     _check_finite("observation", obs, 0)
@@ -63,7 +66,8 @@ def run_episode(
     t = 0
     while max_steps is None or t < max_steps:
         if random_actions is not None:
-            action = random_actions.uniform(low, high).astype(env.action_space.dtype)
+            if t % hold == 0:
+                action = random_actions.uniform(low, high).astype(env.action_space.dtype)
         else:
             action, state = agent.predict(obs, state, episode_start=start, deterministic=True)
             start = False

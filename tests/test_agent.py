@@ -559,3 +559,17 @@ def test_train_script_runs_the_pilco_baselines(tmp_path, flags):
     assert proc.returncode == 0, proc.stderr
     (run_dir,) = list(tmp_path.iterdir())
     assert (run_dir / "agent.pt").is_file() and (run_dir / "config.json").is_file()
+
+
+def test_random_episode_holds_each_action_for_random_action_hold_steps():
+    held = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=1, random_action_hold=4), seed=3)
+    acts = held.learn().world.data["act"][0][:, 0]  # 25 steps
+    blocks = [acts[i : i + 4] for i in range(0, len(acts), 4)]
+    assert all(np.all(b == b[0]) for b in blocks)  # constant within each block of 4
+    assert len({float(b[0]) for b in blocks}) == len(blocks)  # a fresh draw per block
+    plain = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=1), seed=3).learn()
+    # the first draw of the stream is the same; hold 1 draws afresh every step
+    np.testing.assert_array_equal(plain.world.data["act"][0][0], held.world.data["act"][0][0])
+    assert len(set(plain.world.data["act"][0][:, 0].tolist())) == 25
+    with pytest.raises(ValueError, match="random_action_hold must be an integer >= 1"):
+        tiny(random_action_hold=0)
