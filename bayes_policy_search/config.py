@@ -175,9 +175,10 @@ class BPSConfig:
             )
         check_fields(self)  # types: bools are bools, ints ints, floats finite
         lows = {
-            "episodes": 1, "random_episodes": 1, "random_action_hold": 1, "horizon": 1, "particles": 1, "features": 1,
-            "reward_features": 1, "fit_iterations": 0, "eval_episodes": 0, "eval_particles": 1,
-            "restarts": 0, "max_episode_steps": 1, "incumbent_horizon": 1, "belief_dim": 1,
+            "episodes": 1, "random_episodes": 1, "random_action_hold": 1, "horizon": 1,
+            "particles": 1, "features": 1, "reward_features": 1, "fit_iterations": 0,
+            "eval_episodes": 0, "eval_particles": 1, "restarts": 0, "max_episode_steps": 1,
+            "incumbent_horizon": 1, "belief_dim": 1,
         }  # fmt: skip
         for name, low in lows.items():
             value = getattr(self, name)

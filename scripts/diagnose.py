@@ -9,6 +9,14 @@ the imagined whole-episode return is as bad as the real one, the policy is short
 was optimised over H steps only); if it is good while the real one is bad, the model is wrong
 where the policy goes; if imagined and real agree over H but the episode still fails, the
 failure happens after the horizon.
+
+    python scripts/diagnose.py EARLY/agent.pt --policy-of LATE/agent.pt
+
+judges another agent's policy (say, one that solves the task, saved after more episodes of the
+same run) by this agent's models: its real returns, its imagined whole-episode returns under
+these models, and these models' one-step errors along its real episodes. If a policy that
+solves the task scores badly under the early models, the early data do not support it: the
+models are wrong where it goes, and no search on them can find it.
 """
 
 from __future__ import annotations
@@ -32,9 +40,13 @@ def main() -> int:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--particles", type=int, default=50)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--policy-of", metavar="CHECKPOINT", help="judge this agent's policy instead")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     agent = BayesPolicySearchAgent.load(args.checkpoint)
+    if args.policy_of is not None:
+        judge_other_policy(agent, BayesPolicySearchAgent.load(args.policy_of), args)
+        return 0
     c = agent.config
     engine_h = agent.world.rollout_engine(agent.policy, agent.config.horizon, agent.device)
     print(
@@ -75,6 +87,62 @@ def main() -> int:
     m = np.array([r[1:] for r in rows]).mean(0)
     print("| mean | " + " | ".join(f"{v:.1f}" for v in m) + " |")
     return 0
+
+
+def judge_other_policy(
+    agent: BayesPolicySearchAgent, other: BayesPolicySearchAgent, args: argparse.Namespace
+) -> list[tuple[float, ...]]:
+    """``other``'s policy judged by ``agent``'s models (see the module doc); prints the table
+    and returns its rows ``(eval seed, real return, imagined return, dynamics RMSE, max |z|,
+    reward RMSE, reward mean error)``."""
+    if other.task.env_id != agent.task.env_id or other.state_dim != agent.state_dim:
+        raise SystemExit(
+            f"diagnose: --policy-of is an agent of {other.task.env_id}, the checkpoint one of "
+            f"{agent.task.env_id}; give two agents of the same task"
+        )
+    print(
+        f"{agent.task.env_id}: the policy of an agent after {other.num_episodes} episodes, judged "
+        f"by the models of one after {agent.num_episodes}"
+    )
+    print(
+        "| eval seed | real return | imagined whole episode (these models) | dynamics one-step "
+        "RMSE | dynamics max abs z | reward one-step RMSE | reward mean error |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    gen = torch.Generator().manual_seed(0)
+    theta = other.policy.get_flat().detach().unsqueeze(0)
+    rows = []
+    for i in range(args.episodes):
+        seed = EVAL_SEED_OFFSET + i
+        ep = run_episode(other.env, other, seed=seed, max_steps=other.config.max_episode_steps)
+        engine = agent.world.rollout_engine(other.policy, ep.steps, agent.device)
+        s0 = torch.as_tensor(ep.observations[:1]).expand(args.particles, -1)
+        noise = engine.draw_noise(args.particles, gen)
+        imagined = float(engine.evaluate(theta, s0, noise).returns[0])
+        x = torch.as_tensor(np.concatenate([ep.observations, ep.actions], -1))
+        nxt = torch.as_tensor(ep.next_observations)
+        mean, var = agent.world.dynamics.predict(x)
+        z = float(((nxt - mean).abs() / var.sqrt()).max())
+        dyn_rmse = float((nxt - mean).pow(2).mean().sqrt())
+        if agent.world.reward_model is not None:
+            r_mean, _ = agent.world.reward_model.predict(agent.world.reward_input(x, nxt))
+            err = r_mean[:, 0] - torch.as_tensor(ep.rewards)
+            rew_rmse, rew_bias = float(err.pow(2).mean().sqrt()), float(err.mean())
+        else:  # a known reward has no error
+            rew_rmse = rew_bias = 0.0
+        # the imagined return is discounted by the agent's gamma; the real one is not
+        row = (seed, ep.total_return, imagined, dyn_rmse, z, rew_rmse, rew_bias)
+        rows.append(row)
+        print(
+            f"| {seed} | {row[1]:.1f} | {row[2]:.1f} | {row[3]:.4f} | {row[4]:.1f} | "
+            f"{row[5]:.2f} | {row[6]:.2f} |"
+        )
+    m = np.array([r[1:] for r in rows]).mean(0)
+    print(
+        f"| mean | {m[0]:.1f} | {m[1]:.1f} | {m[2]:.4f} | {m[3]:.1f} | {m[4]:.2f} | {m[5]:.2f} |"
+    )
+    print(f"(imagined returns discounted by gamma = {agent.config.gamma}; real ones are not)")
+    return rows
 
 
 if __name__ == "__main__":

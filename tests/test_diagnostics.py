@@ -145,3 +145,59 @@ def test_runner_row_and_report_figures(tmp_path):
         for kind in ("one_step", "reward", "reward_goal", "trajectories")
     ]
     assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def _load_diagnose_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "diagnose.py"
+    spec = importlib.util.spec_from_file_location("diagnose_script", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_diagnose_policy_of_judges_a_later_policy_by_earlier_models(tmp_path, capsys):
+    import argparse
+
+    import torch
+
+    from agents import BayesPolicySearchAgent
+    from bayes_policy_search import thesis_config
+    from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, evaluate, run_episode
+
+    diagnose = _load_diagnose_script()
+    small = dict(horizon=5, particles=3, features=8, reward_features=8, eval_episodes=0,
+                 eval_particles=4, restarts=0, incumbent_horizon=None, **TINY)  # fmt: skip
+    small["cmaes"] = {"generations": 2, "popsize": 4}
+    early = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **small), seed=1)
+    early.learn(2)
+    late = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **small), seed=2)
+    late.learn(3)
+    args = argparse.Namespace(episodes=2, particles=5)
+    rows = diagnose.judge_other_policy(early, late, args)
+    assert "judged by the models of one after 2" in capsys.readouterr().out
+    real = evaluate(late, late.env, episodes=2, max_steps=30)
+    assert [r[0] for r in rows] == [EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + 1]
+    np.testing.assert_allclose([r[1] for r in rows], real.returns, rtol=1e-12)
+    ep = run_episode(late.env, late, seed=EVAL_SEED_OFFSET, max_steps=30)
+    ref = early.world.one_step_error(ep)  # the same one-step errors, by the world model's own
+    assert rows[0][3] == pytest.approx(ref["model/dynamics_one_step_rmse"], rel=1e-12)
+    assert rows[0][5] == pytest.approx(ref["model/reward_rmse"], rel=1e-12)
+    assert all(np.isfinite(r).all() for r in map(np.asarray, rows))
+    # the imagined return is that of the later policy under the earlier models, from the
+    # episode's start state (the script's first noise draw of a generator seeded 0)
+    engine = early.world.rollout_engine(late.policy, ep.steps, torch.device("cpu"))
+    s0 = torch.as_tensor(ep.observations[:1]).expand(5, -1)
+    noise = engine.draw_noise(5, torch.Generator().manual_seed(0))
+    theta = late.policy.get_flat().unsqueeze(0)
+    assert rows[0][2] == pytest.approx(float(engine.evaluate(theta, s0, noise).returns[0]))
+    own = early.world.rollout_engine(early.policy, ep.steps, torch.device("cpu"))
+    mine = float(own.evaluate(early.policy.get_flat().unsqueeze(0), s0, noise).returns[0])
+    assert rows[0][2] != pytest.approx(mine)  # not the early agent's own policy
+    other_task = BayesPolicySearchAgent(
+        "MountainCarContinuous-v0", thesis_config("MountainCarContinuous-v0", **small), seed=0
+    )
+    with pytest.raises(SystemExit, match="give two agents of the same task"):
+        diagnose.judge_other_policy(early, other_task, args)
