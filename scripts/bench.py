@@ -115,7 +115,8 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
                 pre = np.zeros(emb.dim)
                 for i, (_m, a0, w0, *_r) in enumerate(prep):
                     ainv, w = state[i]
-                    pre += (w - w0).reshape(-1) @ emb.mean_proj[i].numpy()
+                    if emb.include_mean[i]:  # the agent's embedding: the dynamics' shift only
+                        pre += (w - w0).reshape(-1) @ emb.mean_proj[i].numpy()
                     dirs = emb.cov_dirs[i].numpy()  # (G, D, K)
                     red = np.einsum("gdk,gde,gek->gk", dirs, a0 - ainv, dirs)
                     red /= np.trace(a0, axis1=-2, axis2=-1)[:, None]

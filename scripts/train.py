@@ -52,7 +52,7 @@ SCRIPT_FLAGS = """script flags (every other flag is a field of the agent's confi
                       run's own unless given (the same seed, threads and workers give the
                       same run, bit for bit)
   --workers N         bps: processes that share each CMA-ES generation's candidates
-                      (default 2 where there are 2 CPUs, else 1; 1.3-1.5x faster on 2
+                      (default 2 where there are 2 CPUs, else 1; 1.2-1.6x faster on 2
                       idle cores, BENCHMARKS.md; results differ from 1 process by round-off,
                       which CMA-ES can amplify); with --resume the run's own unless given
   --resume RUN_DIR    continue the bps, pilco or deep_pilco run in RUN_DIR from its last
