@@ -261,9 +261,15 @@ def regression_study(
         t0 = time.perf_counter()
         action_rng = seeds.numpy("random_actions")
         steps = config.max_episode_steps
+        hold = config.random_action_hold  # the random episodes are drawn as the agent's are
         train = [
             run_episode(
-                env, None, seed=seeds.episode_seed(i), max_steps=steps, random_actions=action_rng
+                env,
+                None,
+                seed=seeds.episode_seed(i),
+                max_steps=steps,
+                random_actions=action_rng,
+                hold=hold,
             )
             for i in range(train_episodes)
         ]
@@ -273,6 +279,7 @@ def regression_study(
             seed=int(heldout_seed),
             max_steps=steps,
             random_actions=np.random.RandomState(int(heldout_seed)),
+            hold=hold,
         )
         space = env.observation_space
         low = torch.as_tensor(np.asarray(space.low, np.float64))

@@ -56,6 +56,11 @@ def run_episode(
     given, each held for ``hold`` steps) until termination, truncation or ``max_steps``."""
     if isinstance(hold, bool) or not isinstance(hold, int) or hold < 1:
         raise ValueError(f"hold must be an integer >= 1 (steps per random action), received {hold}")
+    if hold != 1 and random_actions is None:
+        raise ValueError(
+            f"hold={hold} applies to random actions only; pass random_actions (a RandomState) "
+            "or leave hold at 1"
+        )
     obs, _ = env.reset(seed=seed)
     obs = np.asarray(obs, dtype=np.float64)
     _check_finite("observation", obs, 0)

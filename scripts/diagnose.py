@@ -44,6 +44,11 @@ def main() -> int:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     agent = BayesPolicySearchAgent.load(args.checkpoint)
+    if not agent.world.fitted:
+        raise SystemExit(
+            f"diagnose: {args.checkpoint} was saved before its models were fitted (after the "
+            "random episode only); give a checkpoint saved after a policy episode"
+        )
     if args.policy_of is not None:
         judge_other_policy(agent, BayesPolicySearchAgent.load(args.policy_of), args)
         return 0
@@ -99,6 +104,19 @@ def judge_other_policy(
         raise SystemExit(
             f"diagnose: --policy-of is an agent of {other.task.env_id}, the checkpoint one of "
             f"{agent.task.env_id}; give two agents of the same task"
+        )
+    mine, theirs = agent.world.embedding, other.world.embedding
+    same_embedding = (mine is None and theirs is None) or (
+        mine is not None
+        and theirs is not None
+        and mine.state_dict().keys() == theirs.state_dict().keys()
+        and all(torch.equal(v, theirs.state_dict()[k]) for k, v in mine.state_dict().items())
+    )
+    if not same_embedding:
+        # the policy would read this agent's belief embedding, not the one it was trained on
+        raise SystemExit(
+            "diagnose: --policy-of needs two agents with the same belief embedding (the same "
+            "seed and config) or both without belief input (--no-belief-input)"
         )
     print(
         f"{agent.task.env_id}: the policy of an agent after {other.num_episodes} episodes, judged "

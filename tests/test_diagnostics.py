@@ -169,7 +169,8 @@ def test_diagnose_policy_of_judges_a_later_policy_by_earlier_models(tmp_path, ca
 
     diagnose = _load_diagnose_script()
     small = dict(horizon=5, particles=3, features=8, reward_features=8, eval_episodes=0,
-                 eval_particles=4, restarts=0, incumbent_horizon=None, **TINY)  # fmt: skip
+                 eval_particles=4, restarts=0, incumbent_horizon=None, belief_input=False,
+                 **TINY)  # fmt: skip
     small["cmaes"] = {"generations": 2, "popsize": 4}
     early = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **small), seed=1)
     early.learn(2)
@@ -201,3 +202,27 @@ def test_diagnose_policy_of_judges_a_later_policy_by_earlier_models(tmp_path, ca
     )
     with pytest.raises(SystemExit, match="give two agents of the same task"):
         diagnose.judge_other_policy(early, other_task, args)
+    # a policy with belief input reads its own agent's embedding: another seed's is refused,
+    # the same seed's (the same projection) is judged
+    with_input = {**small, "belief_input": True}
+    a1 = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **with_input), seed=1)
+    a2 = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **with_input), seed=2)
+    a1.learn(2)
+    a2.learn(2)
+    with pytest.raises(SystemExit, match="the same belief embedding"):
+        diagnose.judge_other_policy(a1, a2, args)
+    with pytest.raises(SystemExit, match="the same belief embedding"):
+        diagnose.judge_other_policy(early, a2, args)  # one with input, one without
+    a1_later = BayesPolicySearchAgent(
+        "Pendulum-v1", thesis_config("Pendulum-v1", **with_input), seed=1
+    ).learn(3)
+    assert len(diagnose.judge_other_policy(a1, a1_later, args)) == 2
+
+
+def test_run_episode_refuses_hold_without_random_actions():
+    import gymnasium
+
+    from bayes_policy_search.evaluation import run_episode
+
+    with pytest.raises(ValueError, match="applies to random actions only"):
+        run_episode(gymnasium.make("Pendulum-v1"), None, seed=0, hold=3)
