@@ -156,9 +156,7 @@ def judge_other_policy(
             f"{row[5]:.2f} | {row[6]:.2f} |"
         )
     m = np.array([r[1:] for r in rows]).mean(0)
-    print(
-        f"| mean | {m[0]:.1f} | {m[1]:.1f} | {m[2]:.4f} | {m[3]:.1f} | {m[4]:.2f} | {m[5]:.2f} |"
-    )
+    print(f"| mean | {m[0]:.1f} | {m[1]:.1f} | {m[2]:.4f} | {m[3]:.1f} | {m[4]:.2f} | {m[5]:.2f} |")
     print(f"(imagined returns discounted by gamma = {agent.config.gamma}; real ones are not)")
     return rows
 
