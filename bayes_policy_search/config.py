@@ -89,6 +89,8 @@ class BPSConfig:
     max_lengthscale: float | None = 100.0
     """soft upper bound of fitted length-scales, in input stds (BLRRegressor.
     hyperparameter_penalty; None: LML alone, as the thesis)"""
+    reward_max_lengthscale: float | None = 100.0
+    """the same soft bound for the learned reward model's length-scales alone (None: none)"""
     max_snr: float | None = 500.0
     """soft upper bound of the fitted signal-to-noise ratio (same penalty; None: no bound).
     Without the two bounds the LML fit of Pendulum's reward can run off to a degenerate signal
@@ -207,7 +209,7 @@ class BPSConfig:
             )
         if self.noise_std_floor <= 0:
             raise ValueError(f"noise_std_floor must be > 0, received {self.noise_std_floor}")
-        for name in ("max_lengthscale", "max_snr"):
+        for name in ("max_lengthscale", "reward_max_lengthscale", "max_snr"):
             v = getattr(self, name)
             if v is not None and v <= 1:
                 raise ValueError(f"{name} must be > 1 or None, received {v}")

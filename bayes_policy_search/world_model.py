@@ -114,7 +114,7 @@ class WorldModel:
         if prior is None:
             extra: dict[str, Any] = {
                 "noise_std_floor": c.noise_std_floor,
-                "max_lengthscale": c.max_lengthscale,
+                "max_lengthscale": c.reward_max_lengthscale,
                 "max_snr": c.max_snr,
             }
         else:
