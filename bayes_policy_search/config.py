@@ -95,6 +95,12 @@ class BPSConfig:
     """soft upper bound of the fitted signal-to-noise ratio (same penalty; None: no bound).
     Without the two bounds the LML fit of Pendulum's reward can run off to a degenerate signal
     std, whose huge promised rewards the policy then chases"""
+    variance_recalibration: float | None = None
+    """largest scale of the held-out variance recalibration (models/calibration.py; None: off,
+    the thesis): before each fit the newest real episode, predicted by the models fitted
+    before it, picks per output group the scale k >= 1 of the predictive sd's epistemic part
+    that fits it best, and the new fit's posterior covariance is multiplied by k^2. Not in
+    the thesis; against random features' overconfidence far from the data"""
     reward: Literal["auto", "learned", "known"] = "auto"
     """learned: a BLR reward model; known: the task's torch reward function; auto: known when
     the user gave a reward_fn, learned otherwise"""
@@ -209,7 +215,12 @@ class BPSConfig:
             )
         if self.noise_std_floor <= 0:
             raise ValueError(f"noise_std_floor must be > 0, received {self.noise_std_floor}")
-        for name in ("max_lengthscale", "reward_max_lengthscale", "max_snr"):
+        for name in (
+            "max_lengthscale",
+            "reward_max_lengthscale",
+            "max_snr",
+            "variance_recalibration",
+        ):
             v = getattr(self, name)
             if v is not None and v <= 1:
                 raise ValueError(f"{name} must be > 1 or None, received {v}")

@@ -19,6 +19,7 @@ from torch import Tensor
 from bayes_policy_search.belief import BeliefEmbedding, DenseBelief
 from bayes_policy_search.config import BPSConfig, RewardPrior
 from bayes_policy_search.evaluation import Episode
+from bayes_policy_search.models import blr, calibration
 from bayes_policy_search.models.regressor import BLRRegressor
 from bayes_policy_search.policy import PopulationPolicy
 from bayes_policy_search.rollout import RolloutEngine
@@ -94,6 +95,13 @@ class WorldModel:
             self.embedding = BeliefEmbedding(self.models(), K, gen, include_mean=include)
         self.data: dict[str, list[np.ndarray]] = {k: [] for k in _DATA_KEYS}
         self.fitted = False
+        self.fit_episodes = 0  # episodes the current fit has seen
+        # held-out recalibration scales per model and output group (config.
+        # variance_recalibration); ones: the fitted posteriors as they are
+        self.variance_scale = {
+            "dynamics": torch.ones(self.dynamics.num_groups, dtype=torch.float64),
+            "reward": torch.ones(1, dtype=torch.float64),
+        }
         scale = c.terminal_reward_scale
         # (mean, variance) of the terminal bonus: its prior until terminal steps are seen
         self.terminal_bonus = None if scale is None else (float(scale), float(scale) ** 2)
@@ -138,6 +146,39 @@ class WorldModel:
         ):
             self.data[key].append(np.asarray(arr, dtype=np.float64))
 
+    def _recalibrate(self) -> None:
+        """Held-out variance scales of the fitted models on the episodes they have not seen
+        (models/calibration.py), before they are refitted."""
+        k_max = self.config.variance_recalibration
+        obs, act, rew, nxt = (
+            torch.as_tensor(np.concatenate(self.data[k][self.fit_episodes :], 0))
+            for k in _DATA_KEYS
+        )
+        x = torch.cat([obs, act], -1)
+        scale = self.variance_scale
+        scale["dynamics"] = calibration.heldout_scale(
+            self.dynamics, x, nxt, current=scale["dynamics"], max_scale=k_max
+        )
+        if self.reward_model is not None:
+            xr, y = self.reward_input(x, nxt), rew.reshape(-1, 1)
+            if self.terminal_bonus is not None:  # the step model is of non-terminal steps
+                keep = ~torch.as_tensor(self.terminal_fn(obs, act, nxt)).bool().reshape(-1)
+                xr, y = xr[keep], y[keep]
+            if len(y):
+                scale["reward"] = calibration.heldout_scale(
+                    self.reward_model, xr, y, current=scale["reward"], max_scale=k_max
+                )
+
+    def _temper(self, out: dict[str, float]) -> None:
+        """Temper the fresh fits by the recalibration scales (and log the scales)."""
+        for name, model in (("dynamics", self.dynamics), ("reward", self.reward_model)):
+            if model is None:
+                continue
+            k = self.variance_scale[name]
+            model.posterior = blr.temper(model._require_posterior(), k.pow(2))
+            for g, v in enumerate(k.tolist()):
+                out[f"model/{name}_variance_scale/{g}"] = v
+
     @property
     def num_episodes(self) -> int:
         return len(self.data["obs"])
@@ -156,6 +197,9 @@ class WorldModel:
         sds from the hand-set model fitted on all data, the data have rejected the prior, and
         from then on the reward hyperparameters are fitted by LML."""
         c = self.config
+        if c.variance_recalibration is not None and self.fitted:
+            if self.num_episodes > self.fit_episodes:  # the newest: not seen by these fits
+                self._recalibrate()
         obs, act, rew, nxt = self.dataset()
         x = torch.cat([obs, act], -1)
         fit = self.dynamics.fit(x, nxt, iterations=c.fit_iterations)
@@ -190,7 +234,9 @@ class WorldModel:
                 out["model/terminal_bonus_mean"] = self.terminal_bonus[0]
                 out["model/terminal_bonus_sd"] = math.sqrt(self.terminal_bonus[1])
                 out["model/terminal_steps"] = float(ends.sum())
-        self.fitted = True
+        if c.variance_recalibration is not None:
+            self._temper(out)
+        self.fitted, self.fit_episodes = True, self.num_episodes
         return out
 
     def one_step_error(self, ep: Episode) -> dict[str, float]:
@@ -337,6 +383,8 @@ class WorldModel:
             "data": {k: [torch.as_tensor(a) for a in v] for k, v in self.data.items()},
             "fitted": self.fitted,
             "terminal_bonus": self.terminal_bonus,
+            "variance_scale": dict(self.variance_scale),
+            "fit_episodes": self.fit_episodes,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -350,6 +398,10 @@ class WorldModel:
             self.embedding.load_state_dict(state["embedding"])
         self.data = {k: [t.numpy() for t in state["data"][k]] for k in _DATA_KEYS}
         self.fitted = bool(state["fitted"])
+        # checkpoints from before the recalibration: scales of one, nothing held out
+        if "variance_scale" in state:
+            self.variance_scale = {k: v.clone() for k, v in state["variance_scale"].items()}
+        self.fit_episodes = int(state.get("fit_episodes", len(self.data["obs"])))
         if state.get("terminal_bonus") is not None:
             self.terminal_bonus = tuple(float(v) for v in state["terminal_bonus"])
 

@@ -263,3 +263,25 @@ def refactorize(post: BLRPosterior) -> BLRPosterior:
     round-off drift of many rank-one updates)."""
     eye = torch.eye(post.num_features, dtype=post.gram.dtype, device=post.gram.device)
     return replace(post, chol=safe_cholesky(post.gram + post.ridge[..., None, None] * eye))
+
+
+def temper(post: BLRPosterior, scale2: Tensor | float) -> BLRPosterior:
+    """The posterior with its weight covariance times ``scale2 (...)`` and its mean kept: the
+    statistics of the data seen so far divided by ``scale2`` (their noise variance times
+    ``scale2``) and the prior variance times ``scale2``, so that ``A -> A / scale2`` and
+    ``phi^T A^-1 phi -> scale2 phi^T A^-1 phi``, while observations from now on (:func:`update`)
+    keep the noise variance ``noise_var``. Used by the held-out variance recalibration
+    (:mod:`bayes_policy_search.models.calibration`); ``scale2 = 1`` returns ``post``."""
+    s = torch.as_tensor(scale2, dtype=post.chol.dtype, device=post.chol.device)
+    s = s.expand(post.batch_shape)
+    _check_positive("scale2", s)
+    if bool((s == 1).all()):
+        return post
+    return replace(
+        post,
+        gram=post.gram / s[..., None, None],
+        chol=post.chol / s.sqrt()[..., None, None],
+        phi_t_y=post.phi_t_y / s[..., None, None],
+        y_t_y=post.y_t_y / s[..., None],
+        prior_var=post.prior_var * s,
+    )
