@@ -379,12 +379,14 @@ def git_state(root: str | os.PathLike | None = None) -> tuple[str, bool]:
 
 
 def episode_records(history: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """The row's per-episode records from an agent's ``history`` (``agents.runner.run_seed``)."""
+    """The row's per-episode records from an agent's ``history`` (``agents.runner.run_seed``):
+    the returns and every ``cmaes/*`` and ``model/*`` scalar (the search's and the models'
+    health: one-step errors, recalibration scales, terminal bonus)."""
     records = []
     for h in history:
         rec = {k: _json_scalar(h[k]) for k in _EPISODE_KEYS if k in h}
         for k, v in h.items():
-            if k.startswith("cmaes/") and _is_number(v):
+            if k.startswith(("cmaes/", "model/")) and _is_number(v):
                 rec[k] = _json_scalar(v)
         records.append(rec)
     return records
