@@ -30,6 +30,8 @@ other::
 Its section (key NAME, where one of its experiments has rows) is one line per experiment
 (median evaluation after each real episode, reach, stays, wall time) and its figure
 ``fig_NAME.png`` their curves on one axis; experiments without rows yet are listed as not run.
+The comparison named ``summary`` is not drawn: it names the experiments of the headline table
+(key ``summary``), and key ``all_experiments`` has the same table for every experiment.
 """
 
 from __future__ import annotations
@@ -71,6 +73,10 @@ __all__ = [
 ]
 
 SUMMARY_KEY = "summary"
+"""Marker key of the headline table: the experiments of ``comparisons/summary.toml`` where that
+file exists (the README's one table), else every learning experiment."""
+ALL_KEY = "all_experiments"
+"""Marker key of the table of every learning experiment with rows."""
 """The marker key of the table across experiments."""
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -176,9 +182,13 @@ def markdown_sections(
         for name, rows in by_name.items()
     }
     learning = {n: r for n, r in by_name.items() if not _is_regression(specs[n])}
-    sections[SUMMARY_KEY] = summary_section(learning, specs)
+    sections[ALL_KEY] = summary_section(learning, specs)
+    sections[SUMMARY_KEY] = sections[ALL_KEY]
     for comp in load_comparisons(experiments_dir):
-        if any(n in learning for n in comp.experiments):
+        if comp.name == SUMMARY_KEY:  # the headline table's experiments, in its order
+            headline = {n: learning[n] for n in comp.experiments if n in learning}
+            sections[SUMMARY_KEY] = summary_section(headline, specs, ordered=True)
+        elif any(n in learning for n in comp.experiments):
             sections[comp.name] = comparison_section(comp, learning, specs)
     return sections
 
@@ -274,10 +284,14 @@ def experiment_section(rows: Sequence[Mapping[str, Any]], spec: ExperimentSpec) 
 
 
 def summary_section(
-    by_name: Mapping[str, Sequence[Mapping[str, Any]]], specs: Mapping[str, ExperimentSpec]
+    by_name: Mapping[str, Sequence[Mapping[str, Any]]],
+    specs: Mapping[str, ExperimentSpec],
+    *,
+    ordered: bool = False,
 ) -> str:
-    """One line per experiment: target, reach and stays counts, medians of the first episode
-    at the threshold (over the seeds that get there), final evaluation and wall time."""
+    """One line per experiment (sorted by name, or in ``by_name``'s order with ``ordered``):
+    target, reach and stays counts, medians of the first episode at the threshold (over the
+    seeds that get there), final evaluation and wall time."""
     head = [
         "experiment",
         "agent",
@@ -296,7 +310,7 @@ def summary_section(
         "| " + " | ".join(head) + " |",
         "|" + "---|" * 3 + "---:|" * 2 + "---|" + "---:|" * 5 + "---|",
     ]
-    for name in sorted(by_name):
+    for name in by_name if ordered else sorted(by_name):
         rows, spec = by_name[name], specs[name]
         summaries: list[SeedSummary] = [seed_summary(r, spec) for r in rows]
         n = len(summaries)
@@ -381,7 +395,7 @@ def write_figures(
         )
     for comp in load_comparisons(experiments_dir):
         names = [n for n in comp.experiments if n in by_name]
-        if names:
+        if names and comp.name != SUMMARY_KEY:
             draw(
                 names,
                 f"{comp.title}\nmedian and min-max over seeds",

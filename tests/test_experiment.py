@@ -271,9 +271,11 @@ def test_report_regions_check_and_write(smoke_results, tmp_path):
     _, results, _, _ = smoke_results
     by_name, _ = collect_rows(results)
     sections = markdown_sections(by_name, EXPERIMENTS)
-    assert set(sections) == {"smoke", "summary"}
+    assert set(sections) == {"smoke", "summary", "all_experiments"}
     assert "| seed | 1 | 2 | first >= -1500.0 | reach | stays | wall (s) |" in sections["smoke"]
-    assert "| smoke | bps | Pendulum-v1 | 2 | 2 |" in sections["summary"]
+    assert "| smoke | bps | Pendulum-v1 | 2 | 2 |" in sections["all_experiments"]
+    # the headline table holds the experiments comparisons/summary.toml names: not smoke
+    assert "| smoke |" not in sections["summary"]
     md = tmp_path / "README.md"
     md.write_text(
         "# Title\n\n<!-- report:smoke -->\nold\n<!-- /report:smoke -->\n\ntext\n\n"
@@ -315,9 +317,10 @@ def test_report_figures(smoke_results, tmp_path):
     experiments = _with_comparison(
         tmp_path, 'title = "Smoke twice"\nexperiments = ["smoke", "smoke_copy", "absent"]\n'
     )
+    (experiments / "comparisons" / "summary.toml").write_text('experiments = ["smoke"]\n')
     paths = write_figures(by_name, tmp_path / "docs", experiments)
     names = sorted(p.name for p in paths)
-    assert names == ["curve_smoke.png", "curve_smoke_copy.png", "fig_pair.png"]
+    assert names == ["curve_smoke.png", "curve_smoke_copy.png", "fig_pair.png"]  # no summary
     assert all(p.read_bytes()[:4] == b"\x89PNG" for p in paths)
 
 
@@ -336,6 +339,15 @@ def test_report_comparison_section(smoke_results, tmp_path):
     assert text.endswith("Not run yet: absent.")
     # a comparison none of whose experiments has rows has no section
     assert "pair" not in markdown_sections({}, experiments)
+    # comparisons/summary.toml picks the headline table's experiments, in its order
+    (experiments / "comparisons" / "summary.toml").write_text(
+        'experiments = ["smoke_copy", "absent", "smoke"]\n'
+    )
+    sections = markdown_sections({"smoke": rows, "smoke_copy": copy}, experiments)
+    lines = [line.split(" | ")[0] for line in sections["summary"].splitlines()[2:]]
+    assert lines == ["| smoke_copy", "| smoke"]
+    assert sections["all_experiments"].splitlines()[2].startswith("| smoke |")
+    (experiments / "comparisons" / "summary.toml").unlink()
     for bad, message in [
         ('experiments = "smoke"\n', "non-empty list"),
         ('experiments = ["smoke"]\ntitel = "x"\n', "unknown key(s) ['titel']"),
