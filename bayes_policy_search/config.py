@@ -90,9 +90,8 @@ class BPSConfig:
     """soft upper bound of the dynamics models' fitted length-scales, in input stds
     (BLRRegressor.hyperparameter_penalty; None: LML alone, as the thesis)"""
     reward_max_lengthscale: float | None = 100.0
-    """the same soft bound for the learned reward model's length-scales (None: none). At 3
-    (pendulum_probe_reward_lengthscale_3) it mends the reward's aliasing of the unvisited
-    upright to the bottom after two Pendulum episodes, and the search does no better"""
+    """the same soft bound for the learned reward model's length-scales (None: none);
+    docs/findings.md has what a tighter one does on Pendulum"""
     max_snr: float | None = 500.0
     """soft upper bound of the fitted signal-to-noise ratio (same penalty; None: no bound).
     Without the two bounds the LML fit of Pendulum's reward can run off to a degenerate signal
