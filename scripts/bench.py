@@ -620,12 +620,12 @@ SECTIONS = [
     ("generation_2threads", "One CMA-ES generation, 2 threads", "generation --threads 2"),
     (
         "generation_1thread_busy",
-        "One CMA-ES generation, 1 thread, a busy neighbour on the other core",
+        "One CMA-ES generation, 1 thread, a busy neighbour (a one-thread training run)",
         "generation --threads 1",
     ),
     (
         "generation_2threads_busy",
-        "One CMA-ES generation, 2 threads, a busy neighbour",
+        "One CMA-ES generation, 2 threads, a busy neighbour (a one-thread training run)",
         "generation --threads 2",
     ),
     ("breakdown", "Where a generation spends its time", "breakdown --threads 1"),
