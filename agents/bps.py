@@ -105,7 +105,8 @@ class BayesPolicySearchAgent:
         high = torch.as_tensor(np.asarray(space.high, np.float64))
         self.world = WorldModel(
             S, A, c, self.seeds, reward_fn=self.task.reward_fn, terminal_fn=self.task.terminal_fn,
-            start_state_fn=self.task.start_state_fn, state_low=low, state_high=high,
+            boundary_fn=self.task.boundary_fn, start_state_fn=self.task.start_state_fn,
+            state_low=low, state_high=high,
         )  # fmt: skip
         K = self.world.belief_dim
         a_low = torch.as_tensor(self.env.action_space.low, dtype=torch.float64)
@@ -116,7 +117,8 @@ class BayesPolicySearchAgent:
         self.policy: PopulationPolicy = as_population_policy(policy, S, A, K, a_low, a_high)
         self.workers = as_int("workers", workers, low=1)
         if self.workers > 1:
-            check_shareable(self.device, self.policy, self.world.reward_fn, self.world.terminal_fn)
+            w = self.world
+            check_shareable(self.device, self.policy, w.reward_fn, w.terminal_fn, w.boundary_fn)
         self._pool: RolloutWorkers | None = None
         self.cmaes = CMAESTrainer(c.cmaes, self.seeds.int("cmaes") % 2**32)
         self.rollout_generator = self.seeds.torch("rollouts")

@@ -247,7 +247,11 @@ def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
     if state.get("agent") != cls.__name__:
         raise ValueError(f"{path} is a {state.get('agent')} checkpoint, not {cls.__name__}")
     with describing(path):
-        config = BPSConfig.from_dict(state["config"])
+        stored = dict(state["config"])
+        # saved before the field existed: those agents ended no particle at a boundary, and a
+        # reload or resume keeps what they were trained with
+        stored.setdefault("imagined_boundary", False)
+        config = BPSConfig.from_dict(stored)
         agent = cls(
             env if env is not None else state["env_id"], config, seed=state["seed"], **kwargs
         )

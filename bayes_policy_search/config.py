@@ -64,6 +64,10 @@ class BPSConfig:
     """end imagined particles where the task's termination function (Task.terminal_fn, e.g.
     MountainCar's goal) says the real episode would end; the thesis's rollouts never end (4.2).
     None: on exactly when the user gave a terminal_fn (or the task's settings say so)"""
+    imagined_boundary: bool | None = None
+    """end imagined particles at the task's hard limits (Task.boundary_fn: the PyBullet carts'
+    rail ends, |x| >= 1), which the smooth model cannot learn; not in the thesis, whose
+    rollouts never end. None: on exactly where the task has a boundary_fn"""
     visited_starts: float = 0.0
     """fraction of the P start states of the imagined rollouts drawn from the states visited by
     the policy's real episodes so far (random episodes excluded) instead of the reset

@@ -66,6 +66,9 @@ class RolloutEngine:
         terminal_fn: optional ``(s, a, s') -> bool`` termination of the env (e.g. MountainCar's
             goal): a particle that terminates earns no reward after that step, as the real
             episode would end. None: rollouts never end (the thesis, section 4.2).
+        boundary_fn: optional ``(s, a, s') -> bool``: the particle reached a hard limit of
+            the env the model cannot learn (Task.boundary_fn, e.g. a cart's rail end); it
+            earns that step's reward and nothing after, and no terminal bonus. None: none.
         terminal_bonus: with ``terminal_fn``, ``(mean, variance)`` of a reward paid on the
             step that ends a particle, each particle drawing its own (``BPSConfig.
             terminal_reward_scale``; not in the thesis). None: none.
@@ -94,6 +97,7 @@ class RolloutEngine:
         state_low: Tensor | None = None,
         state_high: Tensor | None = None,
         terminal_fn: RewardFn | None = None,
+        boundary_fn: RewardFn | None = None,
         terminal_bonus: tuple[float, float] | None = None,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
@@ -137,7 +141,7 @@ class RolloutEngine:
         self.state_low = None if state_low is None else torch.as_tensor(state_low).to(**kw)
         self.state_high = None if state_high is None else torch.as_tensor(state_high).to(**kw)
         self.discounts = [self.gamma**t for t in range(self.horizon)]
-        self.terminal_fn = terminal_fn
+        self.terminal_fn, self.boundary_fn = terminal_fn, boundary_fn
         if terminal_bonus is not None and (terminal_fn is None or float(terminal_bonus[1]) < 0):
             raise ValueError(
                 "terminal_bonus needs a terminal_fn and a (mean, variance >= 0), received "
@@ -249,7 +253,8 @@ class RolloutEngine:
 
         s = start_states.to(**kw).unsqueeze(0).expand(C, P, self.state_dim).reshape(B, -1)
         total = torch.zeros(B, **kw)
-        alive = None if self.terminal_fn is None else torch.ones(B, **kw)
+        ends_at = (self.terminal_fn, self.boundary_fn)
+        alive = None if ends_at == (None, None) else torch.ones(B, **kw)
         bonus = None
         if self.terminal_bonus is not None:
             if noise.terminal is None or noise.terminal.shape != (P,):
@@ -296,10 +301,13 @@ class RolloutEngine:
                     )
             if alive is not None:  # no reward after the step that ended the episode
                 r = r * alive
-                ends = alive * self.terminal_fn(s, a, s_next)
-                if bonus is not None:  # paid on the step that ends the particle
-                    r = r + ends * bonus
-                alive = alive - ends
+                if self.terminal_fn is not None:
+                    ends = alive * self.terminal_fn(s, a, s_next)
+                    if bonus is not None:  # paid on the step that ends the particle
+                        r = r + ends * bonus
+                    alive = alive - ends
+                if self.boundary_fn is not None:  # at a wall: this step's reward, then none
+                    alive = alive * torch.logical_not(self.boundary_fn(s, a, s_next))
             total += self.discounts[t] * r
             if record:
                 states.append(s_next.reshape(C, P, -1))

@@ -63,6 +63,10 @@ class Task:
     """the task's reward as a torch function of ``(s, a, s_next)``; None: unknown"""
     terminal_fn: TerminalFn | None = None
     """the env's ``terminated`` as a torch function of ``(s, a, s_next)``; None: unknown"""
+    boundary_fn: TerminalFn | None = None
+    """``(s, a, s_next) -> bool``: the particle has reached a hard limit of the env that the
+    smooth dynamics model cannot learn (the PyBullet carts' rail ends); imagined particles end
+    there (``BPSConfig.imagined_boundary``). Not a termination of the env; None: none"""
     start_state_fn: StartStateFn | None = None
     """draws of the reset distribution; None: resample the observed initial states"""
     reward_inputs: str = "sas"
@@ -94,7 +98,7 @@ class Task:
             )
         if self.shaped and self.reward_fn is None:
             raise ValueError(f"Task({self.env_id!r}): shaped=True needs a reward_fn")
-        for name in ("reward_fn", "terminal_fn", "start_state_fn", "env_factory"):
+        for name in ("reward_fn", "terminal_fn", "boundary_fn", "start_state_fn", "env_factory"):
             value = getattr(self, name)
             if value is not None and not callable(value):
                 raise ValueError(
@@ -145,6 +149,7 @@ class Task:
         *,
         reward_fn: RewardFn | None = None,
         terminal_fn: TerminalFn | None = None,
+        boundary_fn: TerminalFn | None = None,
         start_state_fn: StartStateFn | None = None,
         reward_inputs: str | None = None,
         target_state: Any = None,
@@ -170,6 +175,8 @@ class Task:
             changes.update(reward_fn=reward_fn, user_reward=True, shaped=False)
         if terminal_fn is not None:
             changes.update(terminal_fn=terminal_fn, user_terminal=True)
+        if boundary_fn is not None:
+            changes["boundary_fn"] = boundary_fn
         if start_state_fn is not None:
             changes["start_state_fn"] = start_state_fn
         if reward_inputs is not None:
@@ -265,6 +272,7 @@ THESIS_TASKS: dict[str, Task] = {
             "InvertedPendulumBulletEnv-v0",
             reward_fn=rewards.cos_pole_angle_reward,
             terminal_fn=rewards.inverted_pendulum_terminal,
+            boundary_fn=rewards.bullet_rail_end,
             start_state_fn=rewards.inverted_pendulum_start_states,
             reward_inputs="sas",
             shaped=True,
@@ -278,6 +286,7 @@ THESIS_TASKS: dict[str, Task] = {
             "InvertedDoublePendulumBulletEnv-v0",
             reward_fn=rewards.inverted_double_pendulum_reward,
             terminal_fn=rewards.inverted_double_pendulum_terminal,
+            boundary_fn=rewards.bullet_rail_end,
             start_state_fn=rewards.inverted_double_pendulum_start_states,
             reward_inputs="sa",
             target_state=(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0),
@@ -387,10 +396,19 @@ def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
             "terminal_reward_scale is a prior of the learned reward at imagined terminations: "
             "it needs reward='learned' and imagined_termination=True (or drop it)"
         )
+    boundary = config.imagined_boundary
+    if boundary is None:
+        boundary = task.boundary_fn is not None
+    elif boundary and task.boundary_fn is None:
+        raise ValueError(
+            f"config.imagined_boundary=True but no boundary function is known for "
+            f"{task.env_id!r}: give the Task a boundary_fn=(s, a, s_next) -> bool, or drop it"
+        )
     inputs = task.reward_inputs if config.reward_inputs == "task" else config.reward_inputs
     return config.replace(
-        env_id=task.env_id, reward=reward, imagined_termination=term, reward_inputs=inputs
-    )
+        env_id=task.env_id, reward=reward, imagined_termination=term,
+        imagined_boundary=boundary, reward_inputs=inputs,
+    )  # fmt: skip
 
 
 def check_task_functions(task: Task, state_dim: int, action_dim: int) -> None:
@@ -402,7 +420,7 @@ def check_task_functions(task: Task, state_dim: int, action_dim: int) -> None:
     s = 0.1 * torch.randn(2, state_dim, generator=gen, dtype=torch.float64)
     a = 0.1 * torch.randn(2, action_dim, generator=gen, dtype=torch.float64)
     s2 = s + 0.01
-    for name in ("reward_fn", "terminal_fn"):
+    for name in ("reward_fn", "terminal_fn", "boundary_fn"):
         fn = getattr(task, name)
         if fn is None:
             continue

@@ -54,6 +54,9 @@ class WorldModel:
             or "sas"; the agent resolves "auto" and "task").
         seeds: the agent's random streams (features and embedding draw from their own).
         reward_fn: the known reward ``(s, a, s') -> r`` (used when the reward is known).
+        terminal_fn, boundary_fn: where imagined particles end (the task's ``terminal_fn`` and
+            ``boundary_fn``, used as ``config.imagined_termination`` and ``imagined_boundary``
+            say).
         start_state_fn: ``(P, generator) -> (P, S)`` draws of the reset distribution; None:
             resample the observed initial states.
         state_low, state_high: the observation box (imagined states are clipped to it).
@@ -68,6 +71,7 @@ class WorldModel:
         *,
         reward_fn: RewardFn | None = None,
         terminal_fn: RewardFn | None = None,
+        boundary_fn: RewardFn | None = None,
         start_state_fn: Callable[..., Tensor] | None = None,
         state_low: Tensor | None = None,
         state_high: Tensor | None = None,
@@ -76,6 +80,7 @@ class WorldModel:
         self.state_dim, self.action_dim = S, A = state_dim, action_dim
         self.seeds = seeds
         self.reward_fn, self.terminal_fn = reward_fn, terminal_fn
+        self.boundary_fn = boundary_fn
         self.start_state_fn = start_state_fn
         self.state_low, self.state_high = state_low, state_high
         self.dynamics = BLRRegressor(
@@ -299,6 +304,7 @@ class WorldModel:
             track_belief=c.belief_tracking, embedding=self.embedding, state_low=self.state_low,
             state_high=self.state_high,
             terminal_fn=self.terminal_fn if c.imagined_termination else None,
+            boundary_fn=self.boundary_fn if c.imagined_boundary else None,
             terminal_bonus=self.terminal_bonus,
             dtype=torch.float64 if c.rollout_dtype == "float64" else torch.float32, device=device,
         )  # fmt: skip

@@ -8,8 +8,9 @@ import pytest
 import torch
 from torch import nn
 
-from agents import BayesPolicySearchAgent
+from agents import BayesPolicySearchAgent, persistence
 from bayes_policy_search import BPSConfig, ModulePolicy, Task, thesis_config
+from bayes_policy_search.envs.rewards import bullet_rail_end
 from bayes_policy_search.seeding import STREAMS, Seeds
 from tests.test_agent import PointMass, tiny
 
@@ -56,6 +57,29 @@ def test_terminal_fn_ends_imagined_rollouts_unless_the_config_says_no():
     assert mc.config.imagined_termination is True and mc.config.terminal_reward_scale == 100
     pendulum = BayesPolicySearchAgent("Pendulum-v1", tiny("Pendulum-v1"))
     assert pendulum.config.imagined_termination is False
+
+
+def test_the_bullet_rail_ends_end_imagined_particles_unless_the_config_says_no(tmp_path):
+    ip = "InvertedPendulumBulletEnv-v0"
+    agent = BayesPolicySearchAgent(ip, tiny(ip))
+    assert agent.config.imagined_boundary is True
+    assert agent.world.rollout_engine(agent.policy, 3, agent.device).boundary_fn is bullet_rail_end
+    off = BayesPolicySearchAgent(ip, tiny(ip, imagined_boundary=False))
+    assert off.world.rollout_engine(off.policy, 3, off.device).boundary_fn is None
+    assert BayesPolicySearchAgent("Pendulum-v1", tiny()).config.imagined_boundary is False
+    with pytest.raises(ValueError, match="no boundary function is known"):
+        BayesPolicySearchAgent("Pendulum-v1", tiny(imagined_boundary=True))
+    x = torch.tensor([0.99, 1.0, -1.0, -0.5, 1.2], dtype=torch.float64)
+    s_next = torch.stack([x] + [torch.zeros_like(x)] * 4, -1)
+    assert bullet_rail_end(None, None, s_next).tolist() == [False, True, True, False, True]
+    # a checkpoint saved before the field existed reloads as it was trained: no boundary
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    state = persistence.read_checkpoint(path)
+    del state["config"]["imagined_boundary"]
+    state["config_hash"] = persistence.config_hash(state["config"])
+    persistence.atomic_save(state, path)
+    assert BayesPolicySearchAgent.load(path).config.imagined_boundary is False
 
 
 def test_a_config_for_another_env_is_refused():

@@ -428,3 +428,35 @@ def test_terminal_fn_ends_the_reward_of_a_particle_after_its_terminating_step():
     torch.testing.assert_close(ended.rewards, free.rewards * alive)
     disc = 0.9 ** torch.arange(8, dtype=f64)
     torch.testing.assert_close(ended.particle_returns, (ended.rewards * disc).sum(-1))
+
+
+def test_boundary_fn_ends_a_particle_after_the_step_that_reaches_it_without_a_bonus():
+    # a wall (Task.boundary_fn): the particle earns the reward of the step that reaches it,
+    # nothing after; a terminal bonus is paid only where terminal_fn ends the particle
+    dyn, rew = _fitted_models()
+    policy = _policy(0)
+    g = torch.Generator().manual_seed(7)
+    th = torch.randn(2, policy.num_params, generator=g, dtype=f64)
+    s0 = torch.rand(6, S, generator=g, dtype=f64) * 2 - 1
+
+    def wall(s, a, s_next):
+        return s_next[..., 1].abs() >= 0.5
+
+    def never(s, a, s_next):
+        return torch.zeros(s_next.shape[:-1], dtype=torch.bool)
+
+    kw = {"horizon": 8, "gamma": 0.9, "reward_model": rew}
+    free = RolloutEngine(dyn, policy, **kw)
+    walled = RolloutEngine(
+        dyn, policy, **kw, terminal_fn=never, boundary_fn=wall, terminal_bonus=(50.0, 1.0)
+    )
+    res = {}
+    for name, eng in (("free", free), ("walled", walled)):
+        noise = eng.draw_noise(6, torch.Generator().manual_seed(8))
+        res[name] = eng.evaluate(th, s0, noise, record=True)
+    free_r, walled_r = res["free"], res["walled"]
+    torch.testing.assert_close(walled_r.states, free_r.states)
+    hit = wall(None, None, free_r.states[:, :, 1:])  # (C, P, H)
+    alive = torch.cumprod(torch.cat([torch.ones_like(hit[..., :1]), ~hit[..., :-1]], -1), -1)
+    assert hit.any() and not alive.all() and alive[..., 0].all()
+    torch.testing.assert_close(walled_r.rewards, free_r.rewards * alive)  # and no bonus

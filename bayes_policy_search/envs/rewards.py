@@ -162,6 +162,17 @@ def inverted_pendulum_terminal(s: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
     return torch.atan2(s_next[..., 3], s_next[..., 2]).abs() > BULLET_POLE_LIMIT
 
 
+BULLET_RAIL_LIMIT = 1.0  # the cart's slider joint range is [-1, 1] (both pendulums' MJCF)
+
+
+def bullet_rail_end(s: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
+    """The cart at an end of its rail, ``|x'| >= 1`` (x is the first observation of both
+    PyBullet pendulums): (...,) bool. Not the env's termination: the walls at the rail's ends
+    stop the cart, a discontinuity the smooth dynamics model cannot learn (thesis 4.2), and a
+    cart that reaches one at speed drops the pole within a few steps."""
+    return s_next[..., 0].abs() >= BULLET_RAIL_LIMIT
+
+
 def _single_pole_start(P: int, generator: torch.Generator, offset: float, env_id: str) -> Tensor:
     th = offset + _uniform(P, 1, -BULLET_START_ANGLE, BULLET_START_ANGLE, generator, env_id)
     zero = torch.zeros_like(th)
