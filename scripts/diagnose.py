@@ -17,6 +17,12 @@ same run) by this agent's models: its real returns, its imagined whole-episode r
 these models, and these models' one-step errors along its real episodes. If a policy that
 solves the task scores badly under the early models, the early data do not support it: the
 models are wrong where it goes, and no search on them can find it.
+
+    python scripts/diagnose.py RUN/agent.pt --episode-ends 6
+
+shows how each real episode in the checkpoint ended: its length and its last 6 transitions
+(observation after the step, and the action). Where the episodes of a balance task end with
+the cart at the end of its rail, the wall, not the pole's control, ended them.
 """
 
 from __future__ import annotations
@@ -41,9 +47,15 @@ def main() -> int:
     p.add_argument("--particles", type=int, default=50)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--policy-of", metavar="CHECKPOINT", help="judge this agent's policy instead")
+    p.add_argument(
+        "--episode-ends", type=int, metavar="K", help="show the last K steps of each real episode"
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     agent = BayesPolicySearchAgent.load(args.checkpoint)
+    if args.episode_ends is not None:
+        episode_ends(agent, args.episode_ends)
+        return 0
     if not agent.world.fitted:
         raise SystemExit(
             f"diagnose: {args.checkpoint} was saved before its models were fitted (after the "
@@ -92,6 +104,23 @@ def main() -> int:
     m = np.array([r[1:] for r in rows]).mean(0)
     print("| mean | " + " | ".join(f"{v:.1f}" for v in m) + " |")
     return 0
+
+
+def episode_ends(agent: BayesPolicySearchAgent, k: int) -> list[tuple[int, int, np.ndarray]]:
+    """Print, and return as ``(episode, steps, last (k, S + A) [s', a])``, how each real
+    episode of ``agent`` ended."""
+    if k < 1:
+        raise SystemExit(f"diagnose: --episode-ends must be >= 1, received {k}")
+    data, rows = agent.world.data, []
+    print(f"{agent.task.env_id}: the last {k} steps of each of {agent.num_episodes} real episodes")
+    for i, (nxt, act) in enumerate(zip(data["next"], data["act"]), start=1):
+        last = np.concatenate([nxt[-k:], act[-k:]], -1)
+        kind = "random" if i <= agent.config.random_episodes else "policy"
+        print(f"episode {i} ({kind}), {len(nxt)} steps; rows: s' then a")
+        for j, row in enumerate(last, start=len(nxt) - len(last)):
+            print(f"  step {j}: " + " ".join(f"{v:+.3f}" for v in row))
+        rows.append((i, len(nxt), last))
+    return rows
 
 
 def judge_other_policy(

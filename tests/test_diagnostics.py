@@ -219,6 +219,28 @@ def test_diagnose_policy_of_judges_a_later_policy_by_earlier_models(tmp_path, ca
     assert len(diagnose.judge_other_policy(a1, a1_later, args)) == 2
 
 
+def test_diagnose_episode_ends_shows_the_last_steps_of_every_real_episode(capsys):
+    from agents import BayesPolicySearchAgent
+    from bayes_policy_search import thesis_config
+
+    diagnose = _load_diagnose_script()
+    small = dict(horizon=4, particles=3, features=6, reward_features=6, eval_episodes=0,
+                 restarts=0, **TINY)  # fmt: skip
+    small["cmaes"] = {"generations": 1, "popsize": 4}
+    agent = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **small), seed=0)
+    agent.learn(2)
+    rows = diagnose.episode_ends(agent, 3)
+    out = capsys.readouterr().out
+    assert "episode 1 (random)" in out and "episode 2 (policy)" in out
+    data = agent.world.data
+    for k, ((i, steps, last), nxt, act) in enumerate(zip(rows, data["next"], data["act"]), 1):
+        assert i == k
+        assert steps == len(nxt) and last.shape == (3, 4)
+        np.testing.assert_array_equal(last, np.concatenate([nxt[-3:], act[-3:]], -1))
+    with pytest.raises(SystemExit, match="must be >= 1"):
+        diagnose.episode_ends(agent, 0)
+
+
 def test_run_episode_refuses_hold_without_random_actions():
     import gymnasium
 
