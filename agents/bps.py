@@ -65,6 +65,7 @@ class BayesPolicySearchAgent:
             (None: the thesis MLP).
         reward_fn: ``(s, a, s') -> r`` in torch; the reward is then known (``reward="auto"``).
         terminal_fn: ``(s, a, s') -> bool``; imagined rollouts then end where it says.
+        boundary_fn: ``(s, a, s') -> bool``, a wall the model cannot learn (Task.boundary_fn).
         start_state_fn: ``(P, generator) -> (P, S)`` draws of the reset distribution.
         callback: ``callback(event, info)`` for progress ("episode", "generation").
     """
@@ -84,12 +85,14 @@ class BayesPolicySearchAgent:
         policy: Any = None,
         reward_fn: Callable | None = None,
         terminal_fn: Callable | None = None,
+        boundary_fn: Callable | None = None,
         start_state_fn: Callable | None = None,
         callback: Callback | None = None,
     ) -> None:
         user = {
             "reward_fn": reward_fn,
             "terminal_fn": terminal_fn,
+            "boundary_fn": boundary_fn,
             "start_state_fn": start_state_fn,
         }
         self.task, self.env = resolve_task(env, user)

@@ -66,8 +66,9 @@ class BPSConfig:
     None: on exactly when the user gave a terminal_fn (or the task's settings say so)"""
     imagined_boundary: bool | None = None
     """end imagined particles at the task's hard limits (Task.boundary_fn: the PyBullet carts'
-    rail ends, |x| >= 1), which the smooth model cannot learn; not in the thesis, whose
-    rollouts never end. None: on exactly where the task has a boundary_fn"""
+    rail ends, |x| >= 1), which the smooth model cannot learn, and leave the real transitions
+    that reach them out of the dynamics fit; not in the thesis, whose rollouts never end.
+    None: on exactly where the task has a boundary_fn"""
     visited_starts: float = 0.0
     """fraction of the P start states of the imagined rollouts drawn from the states visited by
     the policy's real episodes so far (random episodes excluded) instead of the reset

@@ -334,8 +334,8 @@ def thesis_config(env_id: str, **overrides: Any) -> BPSConfig:
 
 def resolve_task(env: Any, user: dict[str, Any]) -> tuple[Task, gymnasium.Env]:
     """The task of an agent's ``env`` argument (an id, a Task or an env object) with the
-    user's functions (``reward_fn``, ``terminal_fn``, ``start_state_fn``; None: not given),
-    and the (shaped) env the agent runs on."""
+    user's functions (``reward_fn``, ``terminal_fn``, ``boundary_fn``, ``start_state_fn``;
+    None: not given), and the (shaped) env the agent runs on."""
     given = {k: v for k, v in user.items() if v is not None}
     if isinstance(env, (str, Task)):
         task = get_task(env) if isinstance(env, str) else env

@@ -193,6 +193,20 @@ class WorldModel:
         cat = {k: torch.as_tensor(np.concatenate(v, 0)) for k, v in self.data.items()}
         return cat["obs"], cat["act"], cat["rew"], cat["next"]
 
+    def smooth_steps(self, obs: Tensor, act: Tensor, nxt: Tensor) -> Tensor:
+        """``(N,)`` bool: the transitions the dynamics model is fitted on. With
+        ``config.imagined_boundary``, those that reach the task's boundary (a cart at its
+        rail's end) are left out: imagined particles end there, so the smooth model is never
+        asked to predict past it, and a wall's impact (a cart stopped dead in one step) fitted
+        as a smooth function wrecks the fit everywhere else (docs/findings.md). Not in the
+        thesis. If every transition is at the boundary, all are kept."""
+        keep = torch.ones(len(obs), dtype=torch.bool)
+        if self.config.imagined_boundary and self.boundary_fn is not None:
+            keep = ~torch.as_tensor(self.boundary_fn(obs, act, nxt)).bool().reshape(-1)
+            if not keep.any():
+                keep = torch.ones(len(obs), dtype=torch.bool)
+        return keep
+
     # ------------------------------------------------------------------ fit (Algorithm 2, 4)
     def fit(self) -> dict[str, float]:
         """Fit the dynamics (and reward) models on all data; returns ``model/*`` scalars.
@@ -207,8 +221,11 @@ class WorldModel:
                 self._recalibrate()
         obs, act, rew, nxt = self.dataset()
         x = torch.cat([obs, act], -1)
-        fit = self.dynamics.fit(x, nxt, iterations=c.fit_iterations)
+        smooth = self.smooth_steps(obs, act, nxt)
+        fit = self.dynamics.fit(x[smooth], nxt[smooth], iterations=c.fit_iterations)
         out = {"model/dynamics_fit_nll": fit.nll_per_point}
+        if c.imagined_boundary:
+            out["model/dynamics_boundary_steps"] = float((~smooth).sum())
         if self.reward_model is not None:
             xr, y = self.reward_input(x, nxt), rew.unsqueeze(-1)
             ends = None

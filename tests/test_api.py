@@ -82,6 +82,42 @@ def test_the_bullet_rail_ends_end_imagined_particles_unless_the_config_says_no(t
     assert BayesPolicySearchAgent.load(path).config.imagined_boundary is False
 
 
+def test_the_dynamics_fit_leaves_out_the_transitions_that_reach_the_boundary():
+    def wall(s, a, s_next):
+        return s_next[..., 1] > 0.0
+
+    cfg = tiny("PointMass", imagined_boundary=True)
+    agent = BayesPolicySearchAgent(PointMass(), cfg, boundary_fn=wall, seed=0)
+    agent.learn(1)
+    world = agent.world
+    obs, act, _, nxt = world.dataset()
+    mid = float(nxt[:, 0].median())  # a wall that some of the random episode's steps reach
+
+    def wall_here(s, a, s_next):
+        return s_next[..., 0] > mid
+
+    world.boundary_fn = wall_here
+    flagged = wall_here(obs, act, nxt)
+    assert 0 < int(flagged.sum()) < len(flagged)
+    out = world.fit()
+    assert out["model/dynamics_boundary_steps"] == float(flagged.sum())
+    x = torch.cat([obs, act], -1)
+    with_boundary = world.dynamics.predict(x)[0]
+    means = []
+    for rows in (~flagged, slice(None)):  # fresh models of the same seed: kept steps, all steps
+        fresh = BayesPolicySearchAgent(PointMass(), cfg, boundary_fn=wall, seed=0).world.dynamics
+        fresh.fit(x[rows], nxt[rows], iterations=agent.config.fit_iterations)
+        means.append(fresh.predict(x)[0])
+    torch.testing.assert_close(means[0], with_boundary, rtol=0, atol=0)
+    assert not torch.allclose(means[1], with_boundary)
+    # off, every transition is fitted
+    off_cfg = tiny("PointMass", imagined_boundary=False)
+    off = BayesPolicySearchAgent(PointMass(), off_cfg, boundary_fn=wall, seed=0)
+    off.learn(1)
+    assert "model/dynamics_boundary_steps" not in off.world.fit()
+    assert bool(off.world.smooth_steps(obs, act, nxt).all())
+
+
 def test_a_config_for_another_env_is_refused():
     with pytest.raises(ValueError, match="config is for 'Pendulum-v1' but the env is"):
         BayesPolicySearchAgent("MountainCarContinuous-v0", thesis_config("Pendulum-v1"))
