@@ -159,7 +159,10 @@ def test_a_signal_during_a_checkpoint_write_waits_until_the_write_is_done(
     import signal
 
     sig = getattr(signal, signum)
-    old_handler = signal.getsignal(sig)
+    old_handler, old_int = signal.getsignal(sig), signal.getsignal(signal.SIGINT)
+    # a process started in the background (``cmd &``) inherits SIGINT ignored: give it
+    # Python's default, the handler an interactive run has
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if sig == signal.SIGTERM:
 
         def _interrupt(signum, frame):
@@ -184,7 +187,8 @@ def test_a_signal_during_a_checkpoint_write_waits_until_the_write_is_done(
         with pytest.raises(KeyboardInterrupt):
             agent.learn(2, checkpoint_dir=tmp_path)
     finally:
-        signal.signal(sig, old_handler)
+        if sig == signal.SIGTERM:  # SIGINT keeps Python's default until the end
+            signal.signal(sig, old_handler)
         idle.set()
     monkeypatch.undo()
     assert sent == ["checkpoint.pt.tmp"]  # the interrupt came in the first write of episode 2
@@ -192,9 +196,12 @@ def test_a_signal_during_a_checkpoint_write_waits_until_the_write_is_done(
     assert BayesPolicySearchAgent.load(tmp_path / "checkpoint.prev.pt").num_episodes == 1
     assert not (tmp_path / "checkpoint.pt.tmp").exists()
     # outside a write the signal is not held back
-    with pytest.raises(KeyboardInterrupt):
-        with persistence.deferred_signals():
-            pass
-        os.kill(os.getpid(), signal.SIGINT)
-        for _ in range(1000):  # a few bytecodes for the handler to run
-            pass
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with persistence.deferred_signals():
+                pass
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # a few bytecodes for the handler to run
+                pass
+    finally:
+        signal.signal(signal.SIGINT, old_int)
