@@ -89,6 +89,8 @@ class Task:
     """``reward_fn`` came from the user (then the reward is known unless the config says)"""
     user_terminal: bool = False
     """``terminal_fn`` came from the user (then imagined rollouts end where it says)"""
+    user_boundary: bool = False
+    """``boundary_fn`` came from the user (then imagined rollouts end at it)"""
 
     def __post_init__(self) -> None:
         if self.reward_inputs not in ("sa", "sas"):
@@ -176,7 +178,7 @@ class Task:
         if terminal_fn is not None:
             changes.update(terminal_fn=terminal_fn, user_terminal=True)
         if boundary_fn is not None:
-            changes["boundary_fn"] = boundary_fn
+            changes.update(boundary_fn=boundary_fn, user_boundary=True)
         if start_state_fn is not None:
             changes["start_state_fn"] = start_state_fn
         if reward_inputs is not None:
@@ -340,7 +342,11 @@ def resolve_task(env: Any, user: dict[str, Any]) -> tuple[Task, gymnasium.Env]:
     if isinstance(env, (str, Task)):
         task = get_task(env) if isinstance(env, str) else env
         if given:
-            flags = {"reward_fn": "user_reward", "terminal_fn": "user_terminal"}
+            flags = {
+                "reward_fn": "user_reward",
+                "terminal_fn": "user_terminal",
+                "boundary_fn": "user_boundary",
+            }
             extra = {flags[k]: True for k in given if k in flags}
             task = dataclasses.replace(
                 task, **given, **extra, shaped=task.shaped and "reward_fn" not in given
@@ -399,6 +405,11 @@ def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
     boundary = config.imagined_boundary
     if boundary is None:
         boundary = task.boundary_fn is not None
+    elif not boundary and task.user_boundary:
+        raise ValueError(
+            "boundary_fn was given but config.imagined_boundary=False: drop boundary_fn or "
+            "set it True"
+        )
     elif boundary and task.boundary_fn is None:
         raise ValueError(
             f"config.imagined_boundary=True but no boundary function is known for "

@@ -110,9 +110,12 @@ def test_the_dynamics_fit_leaves_out_the_transitions_that_reach_the_boundary():
         means.append(fresh.predict(x)[0])
     torch.testing.assert_close(means[0], with_boundary, rtol=0, atol=0)
     assert not torch.allclose(means[1], with_boundary)
-    # off, every transition is fitted
+    # a boundary_fn given with the boundary off is not ignored: an error
     off_cfg = tiny("PointMass", imagined_boundary=False)
-    off = BayesPolicySearchAgent(PointMass(), off_cfg, boundary_fn=wall, seed=0)
+    with pytest.raises(ValueError, match="boundary_fn was given but"):
+        BayesPolicySearchAgent(PointMass(), off_cfg, boundary_fn=wall, seed=0)
+    # off, every transition is fitted
+    off = BayesPolicySearchAgent(PointMass(), off_cfg, seed=0)
     off.learn(1)
     assert "model/dynamics_boundary_steps" not in off.world.fit()
     assert bool(off.world.smooth_steps(obs, act, nxt).all())
