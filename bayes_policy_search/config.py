@@ -71,12 +71,14 @@ class BPSConfig:
     None: on exactly where the task has a boundary_fn"""
     visited_starts: float = 0.0
     """fraction of the P start states of the imagined rollouts drawn from the states visited by
-    the policy's real episodes so far (random episodes excluded) instead of the reset
-    distribution. Algorithm 2 (line 2) draws them all from
-    the reset distribution; eq. 3.2 writes the objective as V(s_t, x_t) from any state s_t of an
-    episode. With H = 35 on a 200-step Pendulum episode, reset starts optimise only the first 35
-    steps, and a policy can fail after them from starts where the model predicts that failure
-    (docs/findings.md); visited starts put those later states in the fitness"""
+    the policy's real episodes so far (random episodes excluded) at step H or later, instead of
+    the reset distribution (all reset draws until a policy episode lasts past H). Algorithm 2
+    (line 2) draws them all from the reset distribution; eq. 3.2 writes the objective as
+    V(s_t, x_t) from any state s_t of an episode. With H = 35 on a 200-step Pendulum episode,
+    reset starts optimise only the first 35 steps, and a policy can fail after them from starts
+    where the model predicts that failure (docs/findings.md); visited starts put those later
+    states in the fitness. States before step H are left out: reset starts already cover them,
+    and those of a short failing episode are mostly unrecoverable ones"""
     features: int = 50
     """D, random features per dynamics output"""
     shared_covariance: bool = False

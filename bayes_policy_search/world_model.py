@@ -329,9 +329,12 @@ class WorldModel:
     def sample_start_states(self, num: int, generator: torch.Generator) -> Tensor:
         """``(num, S)`` start states of imagined rollouts: draws of the reset distribution
         (Algorithm 2, line 2), of which a fraction ``config.visited_starts`` are replaced by
-        states the policy visited in its real episodes (random episodes excluded)."""
+        states the policy visited in its real episodes (random episodes excluded) at step H or
+        later: the states that reset starts do not reach within the horizon. Until a policy
+        episode lasts past H, every start is a reset draw."""
         c = self.config
-        policy_obs = self.data["obs"][c.random_episodes :]
+        late = [o[c.horizon :] for o in self.data["obs"][c.random_episodes :]]
+        policy_obs = [o for o in late if len(o)]
         n_visited = round(num * c.visited_starts) if policy_obs else 0
         n_init = num - n_visited
         parts = []

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -266,13 +267,21 @@ def test_visited_starts_mix_reset_draws_with_states_of_policy_episodes():
         .round(12)
         .tolist()
     )
-    agent.learn(2)  # and one policy episode
-    visited = {tuple(r) for r in agent.world.data["obs"][1].round(12).tolist()}
+    agent.learn(2)  # and one policy episode (25 steps, H = 5)
+    policy_obs = agent.world.data["obs"][1].round(12).tolist()
+    late, early = ({tuple(r) for r in part} for part in (policy_obs[5:], policy_obs[:5]))
     s0 = agent.world.sample_start_states(40, agent.rollout_generator)
-    from_data = [tuple(r) in visited for r in s0.numpy().round(12).tolist()]
+    rows = [tuple(r) for r in s0.numpy().round(12).tolist()]
     assert s0.shape == (40, 3) and s0.dtype == torch.float64
-    # the last 20 are visited states; the first 20 fresh reset draws (continuous, so never equal)
-    assert all(from_data[20:]) and not any(from_data[:20])
+    # the last 20 are states of the policy episode at step H or later; the first 20 fresh
+    # reset draws (continuous, so never equal to a visited state)
+    assert all(r in late for r in rows[20:]) and not any(r in late for r in rows[:20])
+    assert not any(r in early for r in rows)
+    # a policy episode no longer than H gives no late states: every start is a reset draw
+    agent.world.config = dataclasses.replace(agent.config, horizon=25)
+    visited = late | early
+    rows = agent.world.sample_start_states(40, agent.rollout_generator).numpy().round(12)
+    assert not any(tuple(r) in visited for r in rows.tolist())
     with pytest.raises(ValueError, match="visited_starts"):
         tiny(visited_starts=1.5)
 
