@@ -26,18 +26,20 @@ import numpy as np
 import torch
 
 from agents import dashboard, persistence
+from bayes_policy_search import model_checks
 from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.envs import check_env_spaces
 from bayes_policy_search.evaluation import Episode, evaluate, run_episode
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.optim.cmaes import CMAESTrainer
 from bayes_policy_search.parallel import RolloutWorkers, check_shareable
-from bayes_policy_search.policy import MLPPolicy, PopulationPolicy, as_population_policy
+from bayes_policy_search.policy import MLPPolicy, PopulationPolicy
 from bayes_policy_search.resources import check_memory
 from bayes_policy_search.search import PolicySearch
 from bayes_policy_search.seeding import Seeds
 from bayes_policy_search.tasks import Task, check_task_functions, resolve_config, resolve_task
-from bayes_policy_search.validation import as_array, as_device, as_int
+from bayes_policy_search.user_policy import as_population_policy
+from bayes_policy_search.validation import as_device, as_int, as_observations
 from bayes_policy_search.world_model import BeliefState, WorldModel
 
 Callback = Callable[[str, dict[str, Any]], None]
@@ -176,22 +178,8 @@ class BayesPolicySearchAgent:
         where it starts afresh. The state is updated in place and returned. Before the first
         fit, or with belief input off, the state stays None. The policy is deterministic, so
         ``deterministic`` changes nothing (as for SB3's DDPG and TD3)."""
-        obs = np.asarray(observation, dtype=np.float64)
-        if obs.ndim not in (1, 2) or obs.shape[-1] != self.state_dim:
-            raise ValueError(
-                f"observation must be (S={self.state_dim},) or (n, S), received {obs.shape}"
-            )
-        single = obs.ndim == 1
-        s = torch.as_tensor(
-            as_array("observation", obs.reshape(-1, obs.shape[-1]), (None, self.state_dim))
-        )
-        n = s.shape[0]
-        e = None
-        if self.world.embedding is not None and not self.world.fitted:
-            e, state = torch.zeros(n, self.world.belief_dim, dtype=torch.float64), None
-        elif self.world.embedding is not None:
-            state = self.world.step_belief(state, episode_start, s, self.fit_count)
-            e = self.world.embed(state.beliefs)
+        s, single = as_observations(observation, self.state_dim)
+        e, state = self.world.policy_belief_input(state, episode_start, s, self.fit_count)
         with torch.no_grad():
             a = self.policy(s, e).detach().to(torch.float64)
         if not torch.isfinite(a).all():
@@ -223,12 +211,7 @@ class BayesPolicySearchAgent:
         self._normalise_policy_inputs()
         scalars["time/fit_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        engine = self.world.rollout_engine(self.policy, c.horizon, self.device)
-        judge = (
-            engine
-            if not c.incumbent_horizon or c.incumbent_horizon == c.horizon
-            else self.world.rollout_engine(self.policy, c.incumbent_horizon, self.device)
-        )
+        engine, judge = self.world.search_engines(self.policy, self.device)
         if self.workers > 1:  # the candidates of each generation split over processes
             self._pool = self._pool or RolloutWorkers(self.workers)
             shared = self._pool.share(engine)
@@ -248,15 +231,10 @@ class BayesPolicySearchAgent:
         seed = self.seeds.episode_seed(self.num_episodes)
         ep = run_episode(self.env, self, seed=seed, max_steps=c.max_episode_steps)
         scalars["time/episode_s"] = time.perf_counter() - t2
-        scalars.update(self.world.one_step_error(ep))
+        scalars.update(model_checks.one_step_error(self.world, ep))
         if self.figures:
             dashboard.log_model_figures(self, ep, self.num_episodes + 1)
-        s0 = torch.as_tensor(ep.observations[0])
-        scalars["rollout/imagined_return_H"] = self.search.imagined_return(
-            self.policy.get_flat(), s0, engine
-        )
-        T = min(c.horizon, ep.steps)
-        scalars["rollout/real_return_H"] = float(np.sum(ep.rewards[:T] * c.gamma ** np.arange(T)))
+        scalars.update(self.search.horizon_returns(self.policy.get_flat(), ep, engine))
         self._add_episode(ep, scalars)
 
     def _on_generation(self, entry: dict[str, Any]) -> None:
@@ -267,15 +245,9 @@ class BayesPolicySearchAgent:
             self.callback("generation", {"episode": self.num_episodes, **entry})
 
     def _normalise_policy_inputs(self) -> None:
-        """Normalise the thesis MLP's state input with the statistics of all observed states;
-        after the first policy episode the policy keeps its input-output map through the new
-        statistics, so each refit does not silently change the policy that CMA-ES warm-starts
-        from and the incumbent check defends."""
-        if not isinstance(self.policy, MLPPolicy):
-            return  # a user's module gets the raw states it was written for
-        obs = self.world.dataset()[0]
-        keep = self.num_episodes > self.config.random_episodes
-        self.policy.set_input_normalization(obs.mean(0), obs.std(0), keep_function=keep)
+        if isinstance(self.policy, MLPPolicy):  # a user's module gets the raw states
+            keep = self.num_episodes > self.config.random_episodes  # after a policy episode
+            self.policy.normalise_to_data(self.world.dataset()[0], keep_function=keep)
 
     def _add_episode(self, ep: Episode, scalars: dict[str, Any]) -> None:
         self.world.add_episode(ep)

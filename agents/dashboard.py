@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bayes_policy_search import model_checks
 from bayes_policy_search.evaluation import Episode
 
 FIGURE_PARTICLES = 10
@@ -50,8 +51,12 @@ def log_model_figures(agent: Any, ep: Episode, step: int) -> None:
     fig = one_step_figure(ep.next_observations, mean.numpy(), var.sqrt().numpy())
     agent.logger.figure("model/one_step", fig, step)
     gen = torch.Generator().manual_seed(step)  # a picture, not part of the run's randomness
-    imagined = world.imagine_under_actions(
-        torch.as_tensor(ep.observations[0]), torch.as_tensor(ep.actions), FIGURE_PARTICLES, gen
+    imagined = model_checks.imagine_under_actions(
+        world,
+        torch.as_tensor(ep.observations[0]),
+        torch.as_tensor(ep.actions),
+        FIGURE_PARTICLES,
+        gen,
     )
     real = np.concatenate([ep.observations[:1], ep.next_observations], 0)
     agent.logger.figure("model/imagined_trajectories", trajectory_figure(real, imagined), step)

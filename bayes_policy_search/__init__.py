@@ -14,10 +14,11 @@ from bayes_policy_search.config import BPSConfig, RewardPrior
 from bayes_policy_search.evaluation import evaluate, run_episode
 from bayes_policy_search.models import BLRRegressor, RandomFourierFeatures
 from bayes_policy_search.optim import CMAESConfig
-from bayes_policy_search.policy import MLPPolicy, ModulePolicy
+from bayes_policy_search.policy import MLPPolicy
 from bayes_policy_search.rollout import RolloutEngine
 from bayes_policy_search.search import PolicySearch
 from bayes_policy_search.tasks import THESIS_TASKS, Task, get_task, thesis_config
+from bayes_policy_search.user_policy import ModulePolicy
 from bayes_policy_search.world_model import WorldModel
 
 try:

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bayes_policy_search import model_checks
 from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.evaluation import Episode, run_episode
 from bayes_policy_search.seeding import Seeds
@@ -305,7 +306,8 @@ def regression_study(
     t0 = time.perf_counter()
     real = np.concatenate([test.observations[:1], test.next_observations], 0)  # (T+1, S)
     imagined = (
-        world.imagine_under_actions(
+        model_checks.imagine_under_actions(
+            world,
             torch.as_tensor(test.observations[0]),
             torch.as_tensor(test.actions),
             trajectories,

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from bayes_policy_search.config import BPSConfig
+from bayes_policy_search.evaluation import Episode
 from bayes_policy_search.optim.cmaes import CMAESTrainer
 from bayes_policy_search.rollout import RolloutEngine
 
@@ -139,6 +140,17 @@ class PolicySearch:
             "cmaes/took_restart": float(i > 0),
         }
         return ([warm, *restarts][i]).to(torch.float64), scalars
+
+    def horizon_returns(
+        self, theta: Tensor, ep: Episode, engine: RolloutEngine
+    ) -> dict[str, float]:
+        """The chosen policy's imagined return over H from the real episode's start state,
+        and the real episode's discounted return over its first H steps (the dashboards'
+        ``rollout/imagined_return_H`` and ``rollout/real_return_H``)."""
+        T = min(self.config.horizon, ep.steps)
+        real = float(np.sum(ep.rewards[:T] * self.config.gamma ** np.arange(T)))
+        imagined = self.imagined_return(theta, torch.as_tensor(ep.observations[0]), engine)
+        return {"rollout/imagined_return_H": imagined, "rollout/real_return_H": real}
 
     def imagined_return(self, theta: Tensor, s0: Tensor, engine: RolloutEngine) -> float:
         """Mean imagined return of one policy from the start state ``s0 (S,)``."""

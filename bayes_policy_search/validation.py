@@ -100,6 +100,18 @@ def as_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray
     return arr
 
 
+def as_observations(observation: Any, state_dim: int) -> tuple[Any, bool]:
+    """``observation`` of shape ``(S,)`` or ``(n, S)`` as a float64 ``(n, S)`` tensor, and
+    whether it was a single one."""
+    import torch
+
+    obs = np.asarray(observation, dtype=np.float64)
+    if obs.ndim not in (1, 2) or obs.shape[-1] != state_dim:
+        raise ValueError(f"observation must be (S={state_dim},) or (n, S), received {obs.shape}")
+    rows = as_array("observation", obs.reshape(-1, state_dim), (None, state_dim))
+    return torch.as_tensor(rows), obs.ndim == 1
+
+
 def as_device(device: Any) -> Any:
     """``device`` as a ``torch.device`` that exists here: "cpu", or "cuda" where CUDA is."""
     import torch

@@ -261,53 +261,6 @@ class WorldModel:
         self.fitted, self.fit_episodes = True, self.num_episodes
         return out
 
-    def one_step_error(self, ep: Episode) -> dict[str, float]:
-        """One-step error of the fitted models on ``ep`` (before it is added): RMSE and mean
-        negative log predictive density per state dimension (raw units), overall RMSE and
-        NLL (normalised units), and the reward's RMSE."""
-        x = torch.as_tensor(np.concatenate([ep.observations, ep.actions], -1))
-        nxt = torch.as_tensor(ep.next_observations)
-        mean, var = self.dynamics.predict(x)
-        err2 = (mean - nxt).pow(2)
-        out = {
-            "model/dynamics_one_step_rmse": float(err2.mean().sqrt()),
-            "model/dynamics_one_step_nll": self.dynamics.negative_log_likelihood(x, nxt),
-        }
-        nll = 0.5 * (torch.log(2 * torch.pi * var) + err2 / var)
-        for i in range(self.state_dim):
-            out[f"model/dynamics_rmse/{i}"] = float(err2[:, i].mean().sqrt())
-            out[f"model/dynamics_nll/{i}"] = float(nll[:, i].mean())
-        if self.reward_model is not None:
-            rm, _ = self.reward_model.predict(self.reward_input(x, nxt))
-            pred = rm[:, 0]
-            if self.terminal_bonus is not None:  # the terminal step's prediction has the bonus
-                obs, act = x[:, : self.state_dim], x[:, self.state_dim :]
-                ends = torch.as_tensor(self.terminal_fn(obs, act, nxt)).bool().reshape(-1)
-                pred = pred + ends * self.terminal_bonus[0]
-            r = torch.as_tensor(ep.rewards)
-            out["model/reward_rmse"] = float((pred - r).pow(2).mean().sqrt())
-        return out
-
-    def imagine_under_actions(
-        self, s0: Tensor, actions: Tensor, num: int, generator: torch.Generator
-    ) -> Tensor:
-        """``(num, T + 1, S)`` imagined trajectories from ``s0 (S,)`` under the logged
-        ``actions (T, A)`` (thesis Figs 4.4/4.7: the model's multi-step view of an episode),
-        each particle tracking its own belief as in a rollout."""
-        policy = _ActionReplay(actions.to(torch.float64), self.state_dim)
-        c = self.config
-        engine = RolloutEngine(
-            self.dynamics, policy, horizon=actions.shape[0], gamma=1.0,
-            reward_model=self.reward_model,
-            reward_fn=self.reward_fn if self.reward_model is None else None,
-            reward_inputs=c.reward_inputs, track_belief=c.belief_tracking,
-            state_low=self.state_low, state_high=self.state_high,
-        )  # fmt: skip
-        starts = s0.reshape(1, -1).expand(num, -1).to(torch.float64)
-        noise = engine.draw_noise(num, generator)
-        res = engine.evaluate(torch.zeros(1, 1, dtype=torch.float64), starts, noise, record=True)
-        return res.states[0]
-
     # ------------------------------------------------------------------ imagined rollouts
     def rollout_engine(
         self, policy: PopulationPolicy, horizon: int, device: torch.device
@@ -325,6 +278,17 @@ class WorldModel:
             terminal_bonus=self.terminal_bonus,
             dtype=torch.float64 if c.rollout_dtype == "float64" else torch.float32, device=device,
         )  # fmt: skip
+
+    def search_engines(
+        self, policy: PopulationPolicy, device: Any = "cpu"
+    ) -> tuple[RolloutEngine, RolloutEngine]:
+        """The engines of one epoch's search: the fitness over H steps, and the incumbent
+        check's judge over ``config.incumbent_horizon`` steps (the same engine where equal)."""
+        c = self.config
+        engine = self.rollout_engine(policy, c.horizon, device)
+        if not c.incumbent_horizon or c.incumbent_horizon == c.horizon:
+            return engine, engine
+        return engine, self.rollout_engine(policy, c.incumbent_horizon, device)
 
     def sample_start_states(self, num: int, generator: torch.Generator) -> Tensor:
         """``(num, S)`` start states of imagined rollouts: draws of the reset distribution
@@ -393,6 +357,19 @@ class WorldModel:
                 b.reset_rows(starts)
         return state
 
+    def policy_belief_input(
+        self, state: BeliefState | None, episode_start: Any, s: Tensor, fit_count: int
+    ) -> tuple[Tensor | None, BeliefState | None]:
+        """The policy's belief input at the observations ``s (n, S)`` and the carried state
+        (:meth:`step_belief`): None and None with belief input off; zeros and None before the
+        first fit (no posterior yet)."""
+        if self.embedding is None:
+            return None, state
+        if not self.fitted:
+            return torch.zeros(s.shape[0], self.belief_dim, dtype=torch.float64), None
+        state = self.step_belief(state, episode_start, s, fit_count)
+        return self.embed(state.beliefs), state
+
     def embed(self, beliefs: list[DenseBelief]) -> Tensor:
         """``(B, K)`` embeddings of real-episode beliefs."""
         assert self.embedding is not None
@@ -450,23 +427,3 @@ def terminal_bonus_posterior(
     scale = float(scale)
     precision = 1.0 / scale**2 + float((1.0 / v).sum())
     return (1.0 / scale + float((e / v).sum())) / precision, 1.0 / precision
-
-
-class _ActionReplay:
-    """A population "policy" that replays logged actions, one row per rollout step (for
-    :meth:`WorldModel.imagine_under_actions`; it ignores states and parameters)."""
-
-    belief_dim = 0
-    num_params = 1
-
-    def __init__(self, actions: Tensor, state_dim: int) -> None:
-        self.actions, self.state_dim, self.t = actions, state_dim, 0
-        self.action_dim = actions.shape[-1]
-
-    def get_flat(self) -> Tensor:
-        return torch.zeros(1, dtype=torch.float64)
-
-    def population_forward(self, thetas: Tensor, s: Tensor, e: Tensor | None = None) -> Tensor:
-        a = self.actions[self.t].expand(*s.shape[:-1], self.action_dim)
-        self.t += 1
-        return a

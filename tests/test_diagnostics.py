@@ -10,6 +10,7 @@ import pytest
 from agents.runner import resolve_config, run_seed
 from bayes_policy_search.diagnostics import coverage, regression_study, trajectory_calibration
 from bayes_policy_search.experiment import ExperimentSpec
+from bayes_policy_search.model_checks import one_step_error
 from bayes_policy_search.report import markdown_sections, write_figures
 
 TINY = {"max_episode_steps": 30, "fit_iterations": 5}
@@ -183,7 +184,7 @@ def test_diagnose_policy_of_judges_a_later_policy_by_earlier_models(tmp_path, ca
     assert [r[0] for r in rows] == [EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + 1]
     np.testing.assert_allclose([r[1] for r in rows], real.returns, rtol=1e-12)
     ep = run_episode(late.env, late, seed=EVAL_SEED_OFFSET, max_steps=30)
-    ref = early.world.one_step_error(ep)  # the same one-step errors, by the world model's own
+    ref = one_step_error(early.world, ep)  # the same one-step errors, by the world model's own
     assert rows[0][3] == pytest.approx(ref["model/dynamics_one_step_rmse"], rel=1e-12)
     assert rows[0][5] == pytest.approx(ref["model/reward_rmse"], rel=1e-12)
     assert all(np.isfinite(r).all() for r in map(np.asarray, rows))

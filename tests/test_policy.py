@@ -4,7 +4,8 @@ import pytest
 import torch
 from torch import Tensor
 
-from bayes_policy_search.policy import MLPPolicy, PopulationPolicy, check_policy
+from bayes_policy_search.policy import MLPPolicy, PopulationPolicy
+from bayes_policy_search.user_policy import check_policy
 
 S, A, K = 3, 2, 4
 

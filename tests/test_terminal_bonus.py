@@ -12,6 +12,7 @@ import torch
 from agents import BayesPolicySearchAgent
 from bayes_policy_search import thesis_config
 from bayes_policy_search.evaluation import Episode
+from bayes_policy_search.model_checks import one_step_error
 from bayes_policy_search.world_model import terminal_bonus_posterior
 from tests.test_agent import tiny
 
@@ -124,4 +125,4 @@ def test_one_step_reward_error_counts_the_bonus_on_terminal_steps():
     mean, _ = world.reward_model.predict(world.reward_input(x, torch.as_tensor(nxt)))
     pred = mean[:, 0] + torch.tensor([0.0, 0.0, world.terminal_bonus[0]])
     want = float((pred - torch.as_tensor(rew)).pow(2).mean().sqrt())
-    assert world.one_step_error(ep)["model/reward_rmse"] == pytest.approx(want, rel=1e-12)
+    assert one_step_error(world, ep)["model/reward_rmse"] == pytest.approx(want, rel=1e-12)

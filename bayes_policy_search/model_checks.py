@@ -1,0 +1,82 @@
+"""What the fitted world model says about a real episode: its one-step errors and imagined
+replays of the episode's logged actions (thesis Figs 4.3/4.4, the dashboards and
+``scripts/diagnose.py``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from bayes_policy_search.evaluation import Episode
+from bayes_policy_search.rollout import RolloutEngine
+from bayes_policy_search.world_model import WorldModel
+
+
+def one_step_error(world: WorldModel, ep: Episode) -> dict[str, float]:
+    """One-step error of the fitted models on ``ep`` (before it is added): RMSE and mean
+    negative log predictive density per state dimension (raw units), overall RMSE and
+    NLL (normalised units), and the reward's RMSE."""
+    x = torch.as_tensor(np.concatenate([ep.observations, ep.actions], -1))
+    nxt = torch.as_tensor(ep.next_observations)
+    mean, var = world.dynamics.predict(x)
+    err2 = (mean - nxt).pow(2)
+    out = {
+        "model/dynamics_one_step_rmse": float(err2.mean().sqrt()),
+        "model/dynamics_one_step_nll": world.dynamics.negative_log_likelihood(x, nxt),
+    }
+    nll = 0.5 * (torch.log(2 * torch.pi * var) + err2 / var)
+    for i in range(world.state_dim):
+        out[f"model/dynamics_rmse/{i}"] = float(err2[:, i].mean().sqrt())
+        out[f"model/dynamics_nll/{i}"] = float(nll[:, i].mean())
+    if world.reward_model is not None:
+        rm, _ = world.reward_model.predict(world.reward_input(x, nxt))
+        pred = rm[:, 0]
+        if world.terminal_bonus is not None:  # the terminal step's prediction has the bonus
+            obs, act = x[:, : world.state_dim], x[:, world.state_dim :]
+            ends = torch.as_tensor(world.terminal_fn(obs, act, nxt)).bool().reshape(-1)
+            pred = pred + ends * world.terminal_bonus[0]
+        r = torch.as_tensor(ep.rewards)
+        out["model/reward_rmse"] = float((pred - r).pow(2).mean().sqrt())
+    return out
+
+
+def imagine_under_actions(
+    world: WorldModel, s0: Tensor, actions: Tensor, num: int, generator: torch.Generator
+) -> Tensor:
+    """``(num, T + 1, S)`` imagined trajectories from ``s0 (S,)`` under the logged
+    ``actions (T, A)`` (thesis Figs 4.4/4.7: the model's multi-step view of an episode),
+    each particle tracking its own belief as in a rollout."""
+    policy = _ActionReplay(actions.to(torch.float64), world.state_dim)
+    c = world.config
+    engine = RolloutEngine(
+        world.dynamics, policy, horizon=actions.shape[0], gamma=1.0,
+        reward_model=world.reward_model,
+        reward_fn=world.reward_fn if world.reward_model is None else None,
+        reward_inputs=c.reward_inputs, track_belief=c.belief_tracking,
+        state_low=world.state_low, state_high=world.state_high,
+    )  # fmt: skip
+    starts = s0.reshape(1, -1).expand(num, -1).to(torch.float64)
+    noise = engine.draw_noise(num, generator)
+    res = engine.evaluate(torch.zeros(1, 1, dtype=torch.float64), starts, noise, record=True)
+    return res.states[0]
+
+
+class _ActionReplay:
+    """A population "policy" that replays logged actions, one row per rollout step (for
+    :func:`imagine_under_actions`; it ignores states and parameters)."""
+
+    belief_dim = 0
+    num_params = 1
+
+    def __init__(self, actions: Tensor, state_dim: int) -> None:
+        self.actions, self.state_dim, self.t = actions, state_dim, 0
+        self.action_dim = actions.shape[-1]
+
+    def get_flat(self) -> Tensor:
+        return torch.zeros(1, dtype=torch.float64)
+
+    def population_forward(self, thetas: Tensor, s: Tensor, e: Tensor | None = None) -> Tensor:
+        a = self.actions[self.t].expand(*s.shape[:-1], self.action_dim)
+        self.t += 1
+        return a
