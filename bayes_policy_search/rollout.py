@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bayes_policy_search.belief import BeliefEmbedding, TrackedPosterior, resolve_kernel
+from bayes_policy_search.belief import TrackedPosterior, resolve_kernel
+from bayes_policy_search.belief_embedding import BeliefEmbedding
 from bayes_policy_search.models.regressor import BLRRegressor
 from bayes_policy_search.policy import PopulationPolicy
 

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bayes_policy_search.belief import BeliefEmbedding, DenseBelief
+from bayes_policy_search.belief import DenseBelief
+from bayes_policy_search.belief_embedding import BeliefEmbedding
 from bayes_policy_search.config import BPSConfig, RewardPrior
 from bayes_policy_search.evaluation import Episode
 from bayes_policy_search.models import blr, calibration

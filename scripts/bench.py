@@ -467,7 +467,7 @@ def bench_breakdown(args: argparse.Namespace) -> None:
     import collections
 
     from agents.bps import BayesPolicySearchAgent
-    from bayes_policy_search import belief, kernels, thesis_config
+    from bayes_policy_search import belief, belief_embedding, kernels, thesis_config
 
     cfg = thesis_config("Pendulum-v1", episodes=1, eval_episodes=0)
     agent = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=0).learn()
@@ -494,7 +494,7 @@ def bench_breakdown(args: argparse.Namespace) -> None:
     wrap(belief.TrackedPosterior, "observe", "TrackedPosterior.observe (history row, probes)")
     wrap(belief.TrackedPosterior, "features", "TrackedPosterior.features (cos, whitening, mean)")
     wrap(type(agent.policy), "population_forward", "policy population forward")
-    wrap(belief.BeliefEmbedding, "__call__", "belief embedding")
+    wrap(belief_embedding.BeliefEmbedding, "__call__", "belief embedding")
     kernels.warm_up()
     for kernel in ("fused", "torch"):
         eng.kernel = kernel

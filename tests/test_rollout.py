@@ -3,7 +3,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bayes_policy_search.belief import BeliefEmbedding, TrackedPosterior
+from bayes_policy_search.belief import TrackedPosterior
+from bayes_policy_search.belief_embedding import BeliefEmbedding
 from bayes_policy_search.models import BLRRegressor, blr
 from bayes_policy_search.policy import MLPPolicy
 from bayes_policy_search.rollout import RolloutEngine
