@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from agents.pilco import PILCOBaseAgent
+from agents.pilco_base import PILCOBaseAgent
 from agents.pilco_control import RBFController, saturating_cost
 
 __all__ = [

@@ -7,9 +7,9 @@ payload records what it belongs to (agent kind, env id and spaces, config hash, 
 version, episode count), and loading checks all of it.
 
 Every agent kind with checkpoints (:class:`~agents.bps.BayesPolicySearchAgent`, the PILCO
-agents of :mod:`agents.pilco`) writes this layout and the fields of :func:`common_fields`; the
-rest of the payload is the kind's own, named by its ``agent`` field, which each kind's loader
-checks first.
+agents through :class:`~agents.pilco_base.PILCOBaseAgent`) writes this layout and the fields of
+:func:`common_fields`; the rest of the payload is the kind's own, named by its ``agent`` field,
+which each kind's loader checks first.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-import agents.pilco as pilco_module
+import agents.pilco_base as pilco_base
 from agents import persistence
 from agents.deep_pilco import (
     DeepPILCOAgent,
@@ -19,6 +19,7 @@ from agents.deep_pilco import (
     deep_pilco_config,
     particle_rollout,
 )
+from agents.pilco import PILCOAgent, PILCOConfig
 from agents.pilco_control import RBFController, saturating_cost
 from tests.test_pilco import assert_same_run
 
@@ -121,13 +122,13 @@ def trained() -> DeepPILCOAgent:
 
 def test_history_and_evaluation_on_a_separate_env(monkeypatch):
     seen = []
-    real = pilco_module.evaluate
+    real = pilco_base.evaluate
 
     def spy(agent, env, **kw):
         seen.append(env)
         return real(agent, env, **kw)
 
-    monkeypatch.setattr(pilco_module, "evaluate", spy)
+    monkeypatch.setattr(pilco_base, "evaluate", spy)
     agent = DeepPILCOAgent("Pendulum-v1", TINY, seed=0).learn()
     assert agent.eval_env is not agent.env and seen and all(e is agent.eval_env for e in seen)
     assert [h["episode"] for h in agent.history] == [1, 2]
@@ -157,7 +158,7 @@ def test_save_load_round_trip(trained, tmp_path, monkeypatch):
         assert torch.equal(trained.model(x), loaded.model(x))
     assert loaded.history == trained.history
     with pytest.raises(ValueError, match="not a DeepPILCOAgent checkpoint"):
-        trained_pilco = pilco_module.PILCOAgent("Pendulum-v1", pilco_module.PILCOConfig())
+        trained_pilco = PILCOAgent("Pendulum-v1", PILCOConfig())
         trained_pilco.save("p.pt")
         DeepPILCOAgent.load("p.pt")
 
@@ -194,7 +195,7 @@ def test_bad_input():
     with pytest.raises(ValueError, match="dropout"):
         DeepPILCOConfig(dropout=1.0)
     with pytest.raises(ValueError, match="must be a DeepPILCOConfig"):
-        DeepPILCOAgent("Pendulum-v1", pilco_module.PILCOConfig())
+        DeepPILCOAgent("Pendulum-v1", PILCOConfig())
     env = gymnasium.make("MountainCarContinuous-v0")
     agent = DeepPILCOAgent(env, deep_pilco_config("MountainCarContinuous-v0", policy_steps=0))
     assert agent.config.start_components == 1 and agent.eval_env is not env

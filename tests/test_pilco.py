@@ -17,6 +17,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 import agents.pilco as pilco_module
+import agents.pilco_base as pilco_base
 from agents import persistence
 from agents.pilco import PILCOAgent, PILCOConfig, pilco_config
 from agents.pilco_control import (
@@ -257,8 +258,8 @@ def test_history_and_evaluation_on_a_separate_env(monkeypatch):
         seen.append(env)
         return real(agent, env, **kw)
 
-    real = pilco_module.evaluate
-    monkeypatch.setattr(pilco_module, "evaluate", spy)
+    real = pilco_base.evaluate
+    monkeypatch.setattr(pilco_base, "evaluate", spy)
     agent = PILCOAgent("Pendulum-v1", TINY, seed=0).learn()
     assert agent.eval_env is not agent.env and seen and all(e is agent.eval_env for e in seen)
     assert [h["episode"] for h in agent.history] == [1, 2]
