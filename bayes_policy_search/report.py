@@ -1,13 +1,10 @@
 """Tables and figures generated from experiment rows (``results/NAME.jsonl``).
 
 :func:`collect_rows` reads the rows, :func:`markdown_sections` turns them into one markdown
-section per experiment plus a ``summary`` across experiments, :func:`write_figures` draws the
-learning curves, and :func:`render_regions` / :func:`stale_regions` keep marker regions of a
-markdown file in step with the rows::
-
-    <!-- report:pendulum_defaults -->
-    (generated: replaced on every --write, compared on every --check)
-    <!-- /report:pendulum_defaults -->
+section per experiment plus a ``summary`` across experiments (the sections that
+:mod:`bayes_policy_search.report_regions` writes into a markdown file's marker regions), and
+:func:`write_figures` draws the learning curves. Table cells are formatted by
+:mod:`bayes_policy_search.report_format`.
 
 The target of each experiment (threshold, reach_by, stays_through) and its description come
 from ``experiments/NAME.toml`` where that file exists (so a changed threshold needs no rerun),
@@ -15,10 +12,9 @@ else from the spec stored in the rows. Reach and stays are judged by
 :func:`bayes_policy_search.experiment.reach_stays`, the one definition.
 
 Experiments of agent "regression" (the thesis's model checks,
-:mod:`bayes_policy_search.diagnostics`) have no learning curve: their section is a table of
-RMSE and calibration (:func:`regression_section`), their figures the thesis's
-(``fig_NAME_one_step.png``, ``fig_NAME_trajectories.png``, ``fig_NAME_reward.png``, drawn from
-the lowest seed's row), and the summary table leaves them out.
+:mod:`bayes_policy_search.diagnostics`) have no learning curve: their section and figures are
+those of :mod:`bayes_policy_search.report_regression` (figures drawn from the lowest seed's
+row), and the summary table leaves them out.
 
 A comparison (the thesis's Figs 4.9, 4.14 and 4.15: agents side by side on one task) is a
 small file ``experiments/comparisons/NAME.toml`` naming the experiments to set beside each
@@ -56,6 +52,12 @@ from bayes_policy_search.experiment import (
     seed_summary,
     spec_of_row,
 )
+from bayes_policy_search.report_format import commits, episode, median, num, seed_list, yes
+from bayes_policy_search.report_regression import (
+    is_regression,
+    regression_figures,
+    regression_section,
+)
 
 __all__ = [
     "SUMMARY_KEY",
@@ -65,9 +67,6 @@ __all__ = [
     "experiment_section",
     "load_comparisons",
     "markdown_sections",
-    "regression_section",
-    "render_regions",
-    "stale_regions",
     "summary_section",
     "write_figures",
 ]
@@ -80,10 +79,6 @@ ALL_KEY = "all_experiments"
 """The marker key of the table across experiments."""
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
-_OPEN_RE = re.compile(r"<!-- report:(?P<key>[A-Za-z0-9_-]+) -->")
-_REGION_RE = re.compile(
-    r"<!-- report:(?P<key>[A-Za-z0-9_-]+) -->(?P<body>.*?)<!-- /report:(?P=key) -->", re.S
-)
 
 
 # ------------------------------------------------------------------------------------ rows
@@ -177,11 +172,11 @@ def markdown_sections(
     specs = _specs(by_name, experiments_dir)
     sections = {
         name: regression_section(rows, specs[name])
-        if _is_regression(specs[name])
+        if is_regression(specs[name])
         else experiment_section(rows, specs[name])
         for name, rows in by_name.items()
     }
-    learning = {n: r for n, r in by_name.items() if not _is_regression(specs[n])}
+    learning = {n: r for n, r in by_name.items() if not is_regression(specs[n])}
     sections[ALL_KEY] = summary_section(learning, specs)
     sections[SUMMARY_KEY] = sections[ALL_KEY]
     for comp in load_comparisons(experiments_dir):
@@ -217,15 +212,15 @@ def comparison_section(
             summaries = [seed_summary(r, spec) for r in rows]
             n = len(summaries)
             cells = [name, spec.agent, str(n)]
-            cells += [_num(_median([ev[e] for ev in evals[name] if e in ev])) for e in episodes]
+            cells += [num(median([ev[e] for ev in evals[name] if e in ev])) for e in episodes]
             if spec.criteria[0] is None:
                 cells += ["", ""]
             else:
                 cells.append(f"{sum(bool(s.reached) for s in summaries)} / {n}")
                 cells.append(f"{sum(bool(s.stays) for s in summaries)} / {n}")
-            cells.append(f"{_median([s.wall_s for s in summaries]):.0f}")
+            cells.append(f"{median([s.wall_s for s in summaries]):.0f}")
             lines.append("| " + " | ".join(cells) + " |")
-        lines += ["", f"Rows: {_commits([r for n in present for r in by_name[n]])}."]
+        lines += ["", f"Rows: {commits([r for n in present for r in by_name[n]])}."]
     if missing:
         lines += ["", f"Not run yet: {', '.join(missing)}."]
     return "\n".join(lines)
@@ -244,36 +239,36 @@ def experiment_section(rows: Sequence[Mapping[str, Any]], spec: ExperimentSpec) 
     target = ""
     if threshold is not None:
         target = (
-            f" Target: evaluation mean return >= {_num(threshold)} by episode {reach_by}, "
+            f" Target: evaluation mean return >= {num(threshold)} by episode {reach_by}, "
             f"held through episode {stays_through}."
         )
     lines.append(
-        f"Seeds {_seed_list([s.seed for s in summaries])}, {spec.episodes} real episodes each "
+        f"Seeds {seed_list([s.seed for s in summaries])}, {spec.episodes} real episodes each "
         f"(episode 1 is the first; its evaluation scores the untrained policy); evaluation: "
         f"mean return of {'/'.join(eval_n)} fixed-seed episodes after each episode."
-        f"{target} Rows: {_commits(rows)}."
+        f"{target} Rows: {commits(rows)}."
     )
     lines.append("")
     head = ["seed", *[str(e) for e in episodes]]
     if threshold is not None:
-        head += [f"first >= {_num(threshold)}", "reach", "stays"]
+        head += [f"first >= {num(threshold)}", "reach", "stays"]
     head.append("wall (s)")
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---:|" * len(head))
     for s, ev in zip(summaries, evals):
-        cells = [str(s.seed), *[_num(ev.get(e)) for e in episodes]]
+        cells = [str(s.seed), *[num(ev.get(e)) for e in episodes]]
         if threshold is not None:
-            cells += [_num(s.first), _yes(s.reached), _yes(s.stays)]
+            cells += [num(s.first), yes(s.reached), yes(s.stays)]
         cells.append(f"{s.wall_s:.0f}")
         lines.append("| " + " | ".join(cells) + " |")
-    med = ["median", *[_num(_median([ev[e] for ev in evals if e in ev])) for e in episodes]]
+    med = ["median", *[num(median([ev[e] for ev in evals if e in ev])) for e in episodes]]
     if threshold is not None:
-        med += [_episode(_median([s.first for s in summaries if s.first is not None])), "", ""]
-    med.append(f"{_median([s.wall_s for s in summaries]):.0f}")
+        med += [episode(median([s.first for s in summaries if s.first is not None])), "", ""]
+    med.append(f"{median([s.wall_s for s in summaries]):.0f}")
     lines.append("| " + " | ".join(med) + " |")
     lines.append("")
     n = len(summaries)
-    wall = f"median wall time {_median([s.wall_s for s in summaries]):.0f} s per seed."
+    wall = f"median wall time {median([s.wall_s for s in summaries]):.0f} s per seed."
     if threshold is not None:
         reached = sum(bool(s.reached) for s in summaries)
         stays = sum(bool(s.stays) for s in summaries)
@@ -318,14 +313,14 @@ def summary_section(
         if threshold is None:
             target, reach, stays, first = "", "", "", ""
         else:
-            target = f">= {_num(threshold)} ({reach_by}, {stays_through})"
+            target = f">= {num(threshold)} ({reach_by}, {stays_through})"
             reach = f"{sum(bool(s.reached) for s in summaries)} / {n}"
             stays = f"{sum(bool(s.stays) for s in summaries)} / {n}"
-            first = _episode(_median([s.first for s in summaries if s.first is not None]))
-        final = _num(_median([s.final for s in summaries if s.final is not None]))
-        wall = f"{_median([s.wall_s for s in summaries]):.0f}"
+            first = episode(median([s.first for s in summaries if s.first is not None]))
+        final = num(median([s.final for s in summaries if s.final is not None]))
+        wall = f"{median([s.wall_s for s in summaries]):.0f}"
         cells = [name, spec.agent, spec.env, str(n), str(spec.episodes), target, reach, stays]
-        cells += [first, final, wall, _commits(rows, short=True)]
+        cells += [first, final, wall, commits(rows, short=True)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -339,7 +334,8 @@ def write_figures(
     """PNG learning curves: ``curve_NAME.png`` per experiment (median and min-max band over
     seeds of the evaluation mean return vs real episode) and ``fig_NAME.png`` per comparison
     (:func:`load_comparisons`) with rows; for "regression" experiments the thesis's model figures
-    instead (:func:`_regression_figures`). Returns the paths written.
+    instead (:func:`bayes_policy_search.report_regression.regression_figures`). Returns the
+    paths written.
 
     Uses matplotlib's Agg canvas directly (no pyplot, no global backend change).
     """
@@ -357,9 +353,9 @@ def write_figures(
     specs = _specs(by_name, experiments_dir)
     written: list[Path] = []
     for name in sorted(by_name):
-        if _is_regression(specs[name]):
-            written += _regression_figures(name, by_name[name][0], out_dir)
-    by_name = {n: r for n, r in by_name.items() if not _is_regression(specs[n])}
+        if is_regression(specs[name]):
+            written += regression_figures(name, by_name[name][0], out_dir)
+    by_name = {n: r for n, r in by_name.items() if not is_regression(specs[n])}
 
     def draw(names: Sequence[str], title: str, path: Path) -> None:
         fig = Figure(figsize=(6.4, 4.0), dpi=100)
@@ -415,270 +411,3 @@ def _band(
         [min(v) for v in values],
         [max(v) for v in values],
     )
-
-
-# ------------------------------------------------------------------- agent "regression"
-def _is_regression(spec: ExperimentSpec) -> bool:
-    return spec.agent == "regression"
-
-
-def regression_section(rows: Sequence[Mapping[str, Any]], spec: ExperimentSpec) -> str:
-    """One "regression" experiment: per seed, what was fitted and held out, and a table of
-    RMSE and the fraction of real values inside the predictive mean +- 1 and +- 2 sd (one
-    step: the model's predictive given the real ``(s_t, a_t)``; multi step: mean and sd of
-    the imagined trajectories at each step), per kept state dim and the reward; with more
-    state dims than kept ones, their median too; MountainCar: the reward model's sd at the
-    goal against the data's."""
-    lines = [f"**{spec.name}**: {spec.agent}, {spec.env}. {spec.description}".rstrip()]
-    for row in rows:
-        g = row["regression"]
-        m = g["metrics"]
-        reward = (
-            f"{g['reward_features']} for the learned reward"
-            if g["reward"] == "learned"
-            else "the known reward"
-        )
-        lines.append(
-            f"Seed {row['seed']}: fitted on {g['train_episodes']} random episode(s) "
-            f"({g['train_points']} points), D = {g['features']} per dynamics output"
-            f"{' (shared covariance)' if g.get('shared_covariance') else ''}, {reward}; "
-            f"scored on one held-out random episode of {g['steps']} steps (env seed "
-            f"{g['heldout_seed']}), {g['trajectories']} imagined trajectories under its actions. "
-            f"Calibrated: +-1 sd ~0.68, +-2 sd ~0.95. Wall {row['wall_s']:.0f} s; "
-            f"{_commits([row])}."
-        )
-        lines.append("")
-        head = ["", "RMSE 1-step", "+-1 sd", "+-2 sd", "RMSE multi-step", "+-1 sd", "+-2 sd"]
-        lines.append("| " + " | ".join(head) + " |")
-        lines.append("|---|" + "---:|" * (len(head) - 1))
-        one, multi = m["one_step"], m["multi_step"]
-        cells = _metric_cells
-        for i, label in zip(g["state_dims"], g["state_names"]):
-            lines.append("| " + " | ".join([label, *cells(one, i), *cells(multi, i)]) + " |")
-        if len(g["state_dims"]) < g["state_dim"]:
-            label = f"median of all {g['state_dim']} state dims"
-            lines.append("| " + " | ".join([label, *cells(one, None), *cells(multi, None)]) + " |")
-        if m.get("reward") is not None:
-            lines.append("| " + " | ".join(["reward", *cells(m["reward"], 0), "", "", ""]) + " |")
-        goal = m.get("goal_reward")
-        if goal is not None:
-            sd, mean, true = goal["sd"], goal["mean"], goal["true"]
-            lines.append("")
-            lines.append(
-                f"Reward model at the goal, never reached by the random data "
-                f"({goal['points']} states with x >= {min(goal['positions']):g}, s' from the env's "
-                f"step): predictive sd {_sig(sd[1])} (median; {_sig(sd[0])} to "
-                f"{_sig(sd[2])}) against {_sig(goal['data_sd'][0])} along the held-out episode "
-                f"(median; max {_sig(goal['data_sd'][1])}), {_sig(goal['sd_ratio'])} times "
-                f"larger; predictive mean {_sig(mean[1])} (median) where the true reward is "
-                f"{_sig(true[1])} (median)."
-            )
-    return "\n".join(lines)
-
-
-def _metric_cells(block: Mapping[str, Any], i: int | None) -> list[str]:
-    """RMSE, +-1 sd and +-2 sd coverage of dim ``i`` of a metrics block (None: the median
-    over its dims)."""
-    keys = ("rmse", "coverage_1sd", "coverage_2sd")
-    vals = [block[k][i] if i is not None else _median(block[k]) for k in keys]
-    return [_sig(vals[0]), _frac(vals[1]), _frac(vals[2])]
-
-
-def _regression_figures(name: str, row: Mapping[str, Any], out_dir: Path) -> list[Path]:
-    """The thesis's model figures of one row: ``fig_NAME_one_step.png`` (Figs 4.3/4.6/4.10),
-    ``fig_NAME_trajectories.png`` (4.4/4.7/4.11) and, with a learned reward,
-    ``fig_NAME_reward.png`` (4.5/4.8); MountainCar also ``fig_NAME_reward_goal.png``, the
-    reward model along the track up to the goal its data never reached."""
-    import numpy as np
-
-    from bayes_policy_search.plots import one_step_figure, trajectory_figure
-
-    g = row["regression"]
-    arr = g["arrays"]
-    names = g["state_names"]
-    fit = (
-        f"{g['env']}, seed {row['seed']}: {g['train_points']} training points, D = {g['features']}"
-    )
-
-    def array(key: str) -> Any:
-        return np.asarray(arr[key], dtype=np.float64)  # None (non-finite) -> nan
-
-    figures = {
-        "one_step": one_step_figure(
-            array("true_next"), array("pred_mean"), array("pred_std"), names,
-            title=f"One-step predictions of s_t+1: true vs predicted mean ± 1 sd\n{fit}",
-        ),
-        "trajectories": trajectory_figure(
-            array("real"), array("imagined"), names,
-            title=f"Real vs {g['trajectories']} imagined trajectories from s_0 under the logged "
-            f"actions\n{fit}",
-        ),
-    }  # fmt: skip
-    if arr.get("reward_mean") is not None:
-        title = f"Rewards: true vs predicted mean ± 1 sd\n{fit}"
-        goal = g["metrics"].get("goal_reward")
-        if goal is not None:
-            title += (
-                f"\nreward sd at the unseen goal {_sig(goal['sd'][1])}, along the data "
-                f"{_sig(goal['data_sd'][0])} (medians)"
-            )
-        figures["reward"] = one_step_figure(
-            array("reward")[:, None],
-            array("reward_mean")[:, None],
-            array("reward_std")[:, None],
-            ["reward r_t"],
-            title=title,
-        )
-        figures["reward"].axes[-1].set_xlabel("time step t (prediction of r_t)")
-        if goal is not None and goal.get("slice") is not None:
-            figures["reward_goal"] = _goal_slice_figure(goal, fit)
-    paths = []
-    for kind, fig in figures.items():
-        path = out_dir / f"fig_{name}_{kind}.png"
-        fig.savefig(path)
-        paths.append(path)
-    return paths
-
-
-def _goal_slice_figure(goal: Mapping[str, Any], fit: str) -> Any:
-    """MountainCar (thesis Fig 4.8's point): the reward model's predictive along the track,
-    true reward, mean +- 1 sd and the sd on a log scale, with the training data's positions
-    shaded and the goal marked."""
-    import numpy as np
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    sl = goal["slice"]
-    x, mean, sd, true = (
-        np.asarray(sl[k], dtype=np.float64) for k in ("position", "mean", "sd", "true")
-    )
-    fig = Figure(figsize=(7.0, 4.6), dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    ax, ax_sd = fig.subplots(2, 1, sharex=True)
-    lo, hi = sl["train_positions"]
-    for a in (ax, ax_sd):
-        a.axvspan(lo, hi, color="0.85", label="training positions")
-        a.axvline(min(goal["positions"]), color="0.3", ls="--", lw=1, label="goal x = 0.45")
-        a.grid(alpha=0.3)
-    ax.fill_between(x, mean - sd, mean + sd, color="tab:green", alpha=0.35, lw=0, label="± 1 sd")
-    ax.plot(x, true, color="tab:blue", lw=1.4, label="true")
-    ax.plot(x, mean, color="tab:purple", lw=1.1, label="predicted mean")
-    ax.set_ylabel("reward")
-    ax.legend(loc="upper left", fontsize="small", ncol=3)
-    ax_sd.semilogy(x, sd, color="tab:green", lw=1.4)
-    ax_sd.set_ylabel("predictive sd")
-    ax_sd.set_xlabel(f"position (velocity {sl['velocity']:g}, action {sl['action']:g})")
-    fig.suptitle(f"Reward model along the track: the goal was never in the data\n{fit}")
-    return fig
-
-
-def _sig(v: float | None) -> str:
-    """3 significant digits: 0.00123, 1.5, 535."""
-    return "" if v is None else f"{v:.3g}"
-
-
-def _frac(v: float | None) -> str:
-    return "" if v is None else f"{v:.2f}"
-
-
-# --------------------------------------------------------------------------- marker regions
-def _regions(text: str, source: str) -> list[re.Match[str]]:
-    regions = list(_REGION_RE.finditer(text))
-    opened = [m.group("key") for m in _OPEN_RE.finditer(text)]
-    if len(opened) != len(regions):
-        closed = {m.group("key") for m in regions}
-        key = next((k for k in opened if k not in closed), opened[-1])
-        raise ValueError(
-            f"{source}: <!-- report:{key} --> has no matching <!-- /report:{key} -->; add it"
-        )
-    return regions
-
-
-def _body(content: str) -> str:
-    return "\n" + content.rstrip("\n") + "\n"
-
-
-def _content(sections: Mapping[str, str], key: str, source: str) -> str:
-    if key not in sections:
-        known = ", ".join(sorted(sections))
-        raise ValueError(
-            f"{source}: marker report:{key} names no experiment with rows (known: {known})"
-        )
-    return sections[key]
-
-
-def render_regions(text: str, sections: Mapping[str, str], source: str = "markdown") -> str:
-    """``text`` with the inside of every ``<!-- report:KEY -->`` ... ``<!-- /report:KEY -->``
-    region replaced by ``sections[KEY]``; everything outside the markers is kept as is.
-
-    Raises:
-        ValueError: an unclosed marker, or a KEY with no section (one line naming ``source``).
-    """
-    _regions(text, source)
-    for m in _REGION_RE.finditer(text):
-        _content(sections, m.group("key"), source)
-    return _REGION_RE.sub(
-        lambda m: (
-            f"<!-- report:{m.group('key')} -->"
-            f"{_body(sections[m.group('key')])}"
-            f"<!-- /report:{m.group('key')} -->"
-        ),
-        text,
-    )
-
-
-def stale_regions(text: str, sections: Mapping[str, str], source: str = "markdown") -> list[str]:
-    """Keys of the marker regions of ``text`` whose content differs from ``sections``, in
-    order of appearance ([]: all up to date). Raises like :func:`render_regions`."""
-    stale = []
-    for m in _regions(text, source):
-        key = m.group("key")
-        if m.group("body") != _body(_content(sections, key, source)) and key not in stale:
-            stale.append(key)
-    return stale
-
-
-# ---------------------------------------------------------------------------------- helpers
-def _num(v: float | int | None) -> str:
-    if v is None:
-        return ""
-    if isinstance(v, int):
-        return str(v)
-    return f"{v:.1f}"
-
-
-def _episode(v: float | None) -> str:
-    """An episode number or a median of them: 3, 2.5."""
-    return "" if v is None else f"{v:g}"
-
-
-def _yes(v: bool | None) -> str:
-    return "" if v is None else ("yes" if v else "no")
-
-
-def _median(values: Sequence[float]) -> float | None:
-    return statistics.median(values) if values else None
-
-
-def _seed_list(seeds: Sequence[int]) -> str:
-    """``[0, 1, 2, 3, 7]`` -> ``"0-3, 7"``."""
-    parts: list[str] = []
-    seeds = sorted(seeds)
-    i = 0
-    while i < len(seeds):
-        j = i
-        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
-            j += 1
-        parts.append(str(seeds[i]) if i == j else f"{seeds[i]}-{seeds[j]}")
-        i = j + 1
-    return ", ".join(parts)
-
-
-def _commits(rows: Sequence[Mapping[str, Any]], short: bool = False) -> str:
-    """The rows' commits (7 hex digits), with the number of rows from a dirty tree."""
-    commits = ", ".join(sorted({str(r.get("commit", "unknown"))[:7] for r in rows}))
-    dirty = sum(bool(r.get("dirty")) for r in rows)
-    if short:
-        return commits + (f" ({dirty} dirty)" if dirty else "")
-    text = "commit " + commits
-    return text + (f", {dirty} of {len(rows)} from a dirty tree" if dirty else ", clean tree")

@@ -6,7 +6,8 @@
 
 KEY is an experiment name or `summary`. Figures: docs/curve_NAME.png per experiment and
 docs/compare_ENV.png where several experiments share an env (--no-figures to skip; --check
-never draws). Logic: bayes_policy_search.report.
+never draws). Logic: bayes_policy_search.report (marker regions:
+bayes_policy_search.report_regions).
 """
 
 from __future__ import annotations
@@ -22,10 +23,9 @@ from bayes_policy_search.report import (  # noqa: E402
     SUMMARY_KEY,
     collect_rows,
     markdown_sections,
-    render_regions,
-    stale_regions,
     write_figures,
 )
+from bayes_policy_search.report_regions import render_regions, stale_regions  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

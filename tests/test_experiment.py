@@ -27,10 +27,9 @@ from bayes_policy_search.report import (
     collect_rows,
     load_comparisons,
     markdown_sections,
-    render_regions,
-    stale_regions,
     write_figures,
 )
+from bayes_policy_search.report_regions import render_regions, stale_regions
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
