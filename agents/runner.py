@@ -19,20 +19,18 @@ from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from bayes_policy_search.experiment import (
+from bayes_policy_search.experiment import ExperimentMismatchError, ExperimentSpec
+from bayes_policy_search.overrides import is_int, merge_overrides
+from bayes_policy_search.rows import (
     ROW_SCHEMA,
-    ExperimentMismatchError,
-    ExperimentSpec,
-    _canonical,
-    _is_int,
-    _one_line,
-    _versions,
+    canonical,
     config_sha,
     episode_records,
     git_state,
+    one_line,
     read_rows,
+    versions,
 )
-from bayes_policy_search.overrides import merge_overrides
 
 __all__ = ["experiment_status", "resolve_config", "run_experiment", "run_seed"]
 
@@ -64,7 +62,7 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
         try:
             config = cls.from_dict(merged)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{where}: {_one_line(e)}") from None
+            raise ValueError(f"{where}: {one_line(e)}") from None
         resolved = config.to_dict()
         if spec.agent == "regression":
             resolved["study"] = _study_settings(spec)
@@ -87,9 +85,9 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
         try:
             config = cls(**merged)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{where}: {_one_line(e)}") from None
+            raise ValueError(f"{where}: {one_line(e)}") from None
         resolved = dataclasses.asdict(config)
-    return config, _canonical(resolved)
+    return config, canonical(resolved)
 
 
 # ------------------------------------------------------------- agent "regression" (model checks)
@@ -185,7 +183,7 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
         "config": resolved,
         "config_sha": config_sha(spec.agent, spec.env, spec.episodes, resolved),
         "spec": spec.to_dict(),
-        "versions": _versions(),
+        "versions": versions(),
         "torch_threads": torch.get_num_threads(),
         "started": started,
         "wall_s": wall,
@@ -271,14 +269,14 @@ def run_experiment(
     cpus = os.cpu_count() or 1
     if workers is None:
         workers = min(2, cpus)
-    if not _is_int(workers) or workers < 1:
+    if not is_int(workers) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, received {workers!r}")
     if backend == "local" and workers > cpus:
         raise ValueError(f"workers={workers} exceeds the {cpus} CPUs here; use at most {cpus}")
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', received {backend!r}")
     seeds = list(spec.seeds if seeds is None else seeds)
-    if not all(_is_int(s) and s >= 0 for s in seeds):
+    if not all(is_int(s) and s >= 0 for s in seeds):
         raise ValueError(f"seeds must be integers >= 0, received {seeds!r}")
     _, resolved = resolve_config(spec)  # a bad override fails here, before any process starts
     commit, _ = git_state()
@@ -355,7 +353,7 @@ def _run_locked(
         seed, err = failures[0]
         raise RuntimeError(
             f"experiment {spec.name!r}: seeds {[s for s, _ in failures]} failed (rows of the "
-            f"others are in {path}); first, seed {seed}: {_one_line(err)}"
+            f"others are in {path}); first, seed {seed}: {one_line(err)}"
         ) from err
     return sorted(out, key=lambda r: r["seed"])
 

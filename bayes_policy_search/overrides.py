@@ -20,7 +20,7 @@ __all__ = ["NONE_STRING", "merge_overrides"]
 NONE_STRING = "none"
 """In ``[overrides]``, this string sets an optional (``X | None``) config field to None."""
 
-_TYPE_NAMES = {
+TYPE_NAMES = {
     bool: "a boolean (true or false)",
     int: "an integer",
     float: "a number",
@@ -77,9 +77,9 @@ def _fits(value: Any, arm: Any, current: Any, where: str, path: str) -> tuple[bo
     if arm is bool:
         return isinstance(value, bool), value
     if arm is int:
-        return _is_int(value), value
+        return is_int(value), value
     if arm is float:
-        return _is_number(value), float(value) if _is_number(value) else value
+        return is_number(value), float(value) if is_number(value) else value
     if arm is str:
         return isinstance(value, str), value
     if dataclasses.is_dataclass(arm) and isinstance(arm, type):
@@ -148,18 +148,18 @@ def _describe(hint: Any) -> str:
         elif isinstance(a, type) and dataclasses.is_dataclass(a):
             names.append(f"a table ({a.__name__})")
         elif isinstance(a, type):
-            names.append(_TYPE_NAMES.get(a, f"a {a.__name__}"))
+            names.append(TYPE_NAMES.get(a, f"a {a.__name__}"))
         else:
             text = str(a).replace("typing.", "")
             names.append("a list" if text.startswith(("tuple", "list")) else text)
     return " or ".join(names)
 
 
-def _is_int(v: Any) -> bool:
+def is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _is_number(v: Any) -> bool:
+def is_number(v: Any) -> bool:
     if isinstance(v, bool):
         return False
     if isinstance(v, (int, float)):

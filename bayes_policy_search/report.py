@@ -9,7 +9,7 @@ section per experiment plus a ``summary`` across experiments (the sections that
 The target of each experiment (threshold, reach_by, stays_through) and its description come
 from ``experiments/NAME.toml`` where that file exists (so a changed threshold needs no rerun),
 else from the spec stored in the rows. Reach and stays are judged by
-:func:`bayes_policy_search.experiment.reach_stays`, the one definition.
+:func:`bayes_policy_search.rows.reach_stays`, the one definition.
 
 Experiments of agent "regression" (the thesis's model checks,
 :mod:`bayes_policy_search.diagnostics`) have no learning curve: their section and figures are
@@ -41,22 +41,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bayes_policy_search.experiment import (
-    ROW_SCHEMA,
-    ExperimentSpec,
-    SeedSummary,
-    _tomllib,
-    episode_evals,
-    list_specs,
-    read_rows,
-    seed_summary,
-    spec_of_row,
-)
+from bayes_policy_search.experiment import ExperimentSpec, list_specs, tomllib_module
 from bayes_policy_search.report_format import commits, episode, median, num, seed_list, yes
 from bayes_policy_search.report_regression import (
     is_regression,
     regression_figures,
     regression_section,
+)
+from bayes_policy_search.rows import (
+    ROW_SCHEMA,
+    SeedSummary,
+    episode_evals,
+    read_rows,
+    seed_summary,
+    spec_of_row,
 )
 
 __all__ = [
@@ -76,7 +74,6 @@ SUMMARY_KEY = "summary"
 file exists (the README's one table), else every learning experiment."""
 ALL_KEY = "all_experiments"
 """Marker key of the table of every learning experiment with rows."""
-"""The marker key of the table across experiments."""
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 
@@ -147,7 +144,7 @@ def load_comparisons(experiments_dir: str | os.PathLike | None) -> list[Comparis
     for path in sorted(folder.glob("*.toml")):
         where = f"comparison {path}"
         try:
-            d = _tomllib().loads(path.read_text())
+            d = tomllib_module().loads(path.read_text())
         except Exception as e:
             raise ValueError(f"{where}: not valid TOML ({str(e).splitlines()[0]})") from None
         unknown = sorted(set(d) - {"title", "experiments"})

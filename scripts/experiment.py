@@ -23,13 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from agents.runner import experiment_status, run_experiment  # noqa: E402
-from bayes_policy_search.experiment import (  # noqa: E402
-    ExperimentSpec,
-    list_specs,
-    load_spec,
-    read_rows,
-    seed_summary,
-)
+from bayes_policy_search.experiment import ExperimentSpec, list_specs, load_spec  # noqa: E402
+from bayes_policy_search.rows import read_rows, seed_summary  # noqa: E402
 
 
 def _table(head: list[str], rows: list[list[str]]) -> str:

@@ -137,11 +137,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
                 cls, default=default, args=rest, prog=prog, config=(tyro.conf.AvoidSubcommands,)
             )
     except SystemExit:
-        raise SystemExit(f"error: {_one_line(captured.getvalue())}") from None
+        raise SystemExit(f"error: {one_line(captured.getvalue())}") from None
     return args, config
 
 
-def _one_line(text: str) -> str:
+def one_line(text: str) -> str:
     """tyro's boxed error message as one line (box drawing and the help pointer dropped)."""
     text = text.split("For full helptext")[0]
     text = re.sub(r"[\u2500-\u257f|+]+|-{3,}", " ", text)

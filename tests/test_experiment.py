@@ -14,15 +14,7 @@ import numpy as np
 import pytest
 
 from agents.runner import experiment_status, resolve_config, run_experiment
-from bayes_policy_search.experiment import (
-    ROW_SCHEMA,
-    ExperimentMismatchError,
-    git_state,
-    list_specs,
-    load_spec,
-    reach_stays,
-    read_rows,
-)
+from bayes_policy_search.experiment import ExperimentMismatchError, list_specs, load_spec
 from bayes_policy_search.report import (
     collect_rows,
     load_comparisons,
@@ -30,6 +22,7 @@ from bayes_policy_search.report import (
     write_figures,
 )
 from bayes_policy_search.report_regions import render_regions, stale_regions
+from bayes_policy_search.rows import ROW_SCHEMA, git_state, reach_stays, read_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"

@@ -15,7 +15,7 @@ from bayes_policy_search.resources import rollout_bytes
 from tests.test_agent import PointMass, tiny
 
 
-def _one_line(exc: pytest.ExceptionInfo) -> str:
+def one_line(exc: pytest.ExceptionInfo) -> str:
     text = str(exc.value)
     assert "\n" not in text, text
     return text
@@ -41,7 +41,7 @@ CONFIG_CASES = [
 def test_config_values_are_checked_by_type(overrides, fragment):
     with pytest.raises(ValueError, match=fragment.replace("(", r"\(")) as exc:
         thesis_config("Pendulum-v1", **overrides)
-    _one_line(exc)
+    one_line(exc)
 
 
 def test_numpy_integers_are_welcome_and_normalised():
@@ -69,14 +69,14 @@ def test_numpy_integers_are_welcome_and_normalised():
 def test_agent_arguments(call, fragment):
     with pytest.raises((ValueError, ImportError), match=fragment) as exc:
         call()
-    _one_line(exc)
+    one_line(exc)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is here")
 def test_a_device_that_is_not_here():
     with pytest.raises(ValueError, match="CUDA is not available") as exc:
         BayesPolicySearchAgent("Pendulum-v1", tiny(), device="cuda")
-    _one_line(exc)
+    one_line(exc)
     with pytest.raises(ValueError, match="CUDA is not available"):
         DDPGAgent("Pendulum-v1", device="cuda")
 
@@ -100,7 +100,7 @@ def test_predict_checks_its_input(obs, fragment):
     agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0)).learn()
     with pytest.raises(ValueError, match=fragment) as exc:
         agent.predict(obs)
-    _one_line(exc)
+    one_line(exc)
 
 
 def test_a_nan_action_never_reaches_the_belief():
@@ -114,7 +114,7 @@ def test_a_nan_action_never_reaches_the_belief():
     agent.policy.set_flat(theta * np.nan)
     with pytest.raises(ValueError, match="the policy returned a non-finite action") as exc:
         agent.predict(obs, state)
-    _one_line(exc)
+    one_line(exc)
     assert all(torch.equal(a, b) for a, b in zip(state.prev, prev))
     agent.policy.set_flat(theta)
     action, state = agent.predict(obs, state)
@@ -139,7 +139,7 @@ def _reward(s, a, s_next):
 def test_user_functions_are_checked_before_any_work(kwargs, fragment):
     with pytest.raises(ValueError, match=fragment) as exc:
         BayesPolicySearchAgent(PointMass(), tiny("PointMass"), **kwargs)
-    _one_line(exc)
+    one_line(exc)
 
 
 class _WideOutput(nn.Module):
@@ -177,7 +177,7 @@ class _Huge(nn.Module):
 def test_policy_outputs_are_checked():
     with pytest.raises(ValueError, match=r"returned actions of shape .*expected") as exc:
         BayesPolicySearchAgent(PointMass(), tiny("PointMass"), policy=_WideOutput().double())
-    _one_line(exc)
+    one_line(exc)
     # actions of 1e9 are clipped to the action box, in imagination and in the env
     agent = BayesPolicySearchAgent(PointMass(), tiny("PointMass"), policy=_Huge())
     action, _ = agent.predict(np.zeros(2))
@@ -206,7 +206,7 @@ def test_nan_from_the_users_functions_names_them():
 def test_sizes_that_cannot_fit_are_refused_up_front():
     with pytest.raises(ValueError, match=r"GiB.*reduce one of them") as exc:
         BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", horizon=10**9))
-    _one_line(exc)
+    one_line(exc)
     small = rollout_bytes(thesis_config("Pendulum-v1"), 3)
     assert small < 2**30  # the thesis settings fit comfortably
     assert rollout_bytes(thesis_config("Pendulum-v1", eval_particles=400), 3) > small
