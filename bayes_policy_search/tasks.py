@@ -217,6 +217,10 @@ _BULLET: dict[str, Any] = {
     # not in the thesis, whose rollouts never end: imagined particles end where the real
     # episode would (did better in 23 of 24 policy episodes, 3 seeds; issue notes)
     "imagined_termination": True,
+    # half the fitness's start states from the policy's real states at step H or later: from
+    # reset starts H = 150 of a 1000-step episode cannot see the cart drift into the rail's
+    # end after step 150 (docs/findings.md; invertedpendulum_visited_starts at 01db2a6)
+    "visited_starts": 0.5,
 }
 
 THESIS_TASKS: dict[str, Task] = {
