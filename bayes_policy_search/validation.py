@@ -105,7 +105,12 @@ def as_observations(observation: Any, state_dim: int) -> tuple[Any, bool]:
     whether it was a single one."""
     import torch
 
-    obs = np.asarray(observation, dtype=np.float64)
+    try:
+        obs = np.asarray(observation, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"observation must be numeric, received {type(observation).__name__}"
+        ) from None
     if obs.ndim not in (1, 2) or obs.shape[-1] != state_dim:
         raise ValueError(f"observation must be (S={state_dim},) or (n, S), received {obs.shape}")
     rows = as_array("observation", obs.reshape(-1, state_dim), (None, state_dim))

@@ -94,6 +94,7 @@ def test_seeds_of_any_size():
         (np.array([0.0, np.inf, 0.0]), "NaN or inf"),
         (np.zeros((2, 2, 3)), r"observation must be \(S=3,\) or \(n, S\)"),
         (np.zeros(4), r"observation must be \(S=3,\)"),
+        ("x", "observation must be numeric"),
     ],
 )
 def test_predict_checks_its_input(obs, fragment):
