@@ -87,6 +87,10 @@ class BPSConfig:
     """model s' - s instead of s' (the thesis's text and seed code use s'; deltas fit better)"""
     kernel: Literal["se", "matern12", "matern32", "matern52"] = "se"
     """kernel of the random features: se, matern12, matern32, matern52"""
+    feature_sampling: Literal["iid", "qmc"] = "iid"
+    """how the random features' frequencies and phases are drawn, for the dynamics and the
+    learned reward: iid (thesis) or qmc, a scrambled Sobol sequence (models/features.py),
+    which approximates the kernel more closely at the same D"""
     fit_iterations: int = 100
     """L-BFGS iterations of the hyperparameter fit per model and epoch"""
     noise_std_floor: float = 1e-2

@@ -86,7 +86,8 @@ class WorldModel:
         self.state_low, self.state_high = state_low, state_high
         self.dynamics = BLRRegressor(
             S + A, S, c.features, shared_covariance=c.shared_covariance, delta=c.delta_targets,
-            kernel=c.kernel, noise_std_floor=c.noise_std_floor, max_lengthscale=c.max_lengthscale,
+            kernel=c.kernel, feature_sampling=c.feature_sampling,
+            noise_std_floor=c.noise_std_floor, max_lengthscale=c.max_lengthscale,
             max_snr=c.max_snr, seed=seeds.int("dynamics_features"),
         )  # fmt: skip
         self.prior_rejected = False  # the hand-set reward prior, until the data reject it
@@ -140,7 +141,10 @@ class WorldModel:
                 "normalize_targets": False,
             }
         seed = self.seeds.int("reward_features")
-        return BLRRegressor(r_in, 1, c.reward_features, kernel=c.kernel, seed=seed, **extra)
+        return BLRRegressor(
+            r_in, 1, c.reward_features, kernel=c.kernel, feature_sampling=c.feature_sampling,
+            seed=seed, **extra,
+        )  # fmt: skip
 
     def reward_input(self, x: Tensor, s_next: Tensor) -> Tensor:
         """The learned reward's input: ``[s, a]`` or ``[s, a, s']``."""

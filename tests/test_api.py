@@ -295,3 +295,12 @@ def test_readme_library_example_runs_and_learns(tmp_path, monkeypatch):
 
     do_nothing = evaluate(Zero(), namespace["PointMass"](), episodes=4).mean
     assert agent.history[-1]["eval/mean_return"] > do_nothing + 1.0
+
+
+def test_feature_sampling_reaches_both_models():
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(feature_sampling="qmc"))
+    assert agent.world.dynamics.features.sampling == "qmc"
+    assert agent.world.reward_model.features.sampling == "qmc"
+    iid = BayesPolicySearchAgent("Pendulum-v1", tiny())
+    assert iid.world.dynamics.features.sampling == "iid"
+    assert not torch.equal(agent.world.dynamics.features.omega, iid.world.dynamics.features.omega)

@@ -88,3 +88,63 @@ def test_wrong_input_shape():
     f = RandomFourierFeatures(2, 5)
     with pytest.raises(ValueError, match="in_dim=2"):
         f(torch.zeros(4, 3, dtype=torch.float64))
+
+
+def _kernel_error_sampling(kernel: str, D: int, sampling: str, seeds: range) -> float:
+    g = torch.Generator().manual_seed(7)
+    x = torch.randn(40, 4, generator=g, dtype=torch.float64)
+    errs = []
+    for s in seeds:
+        f = RandomFourierFeatures(
+            4, D, lengthscale=1.5, kernel=kernel, sampling=sampling,
+            generator=torch.Generator().manual_seed(s),
+        )  # fmt: skip
+        with torch.no_grad():
+            phi = f(x)
+            k = f.kernel_exact(x, x)
+            errs.append((phi @ phi.T - k).norm() / k.norm())
+    return float(torch.stack(errs).mean())
+
+
+# measured ratios qmc / iid of the mean relative error: se 0.80 (D = 50) and 0.60 (D = 200);
+# matern52 0.90 and 0.72, less because its chi-square scale stays i.i.d.
+@pytest.mark.parametrize(("kernel", "bound"), [("se", 0.85), ("matern52", 0.95)])
+def test_qmc_features_approximate_the_kernel_better_than_iid_at_the_same_d(kernel, bound):
+    for D in (50, 200):
+        e_iid = _kernel_error_sampling(kernel, D, "iid", range(10))
+        e_qmc = _kernel_error_sampling(kernel, D, "qmc", range(10))
+        assert e_qmc < bound * e_iid, (D, e_qmc, e_iid)
+
+
+def test_qmc_features_are_unbiased_and_have_the_iid_marginals():
+    # averaged over independent scramblings, phi(x) . phi(y) is the kernel (as for iid draws)
+    x = torch.randn(6, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    mean_k = torch.zeros(6, 6, dtype=torch.float64)
+    for s in range(400):
+        f = RandomFourierFeatures(
+            2, 8, lengthscale=0.8, sampling="qmc", generator=torch.Generator().manual_seed(s)
+        )
+        with torch.no_grad():
+            phi = f(x)
+        mean_k += phi @ phi.T / 400
+    torch.testing.assert_close(mean_k, f.kernel_exact(x, x), atol=0.03, rtol=0)
+    # one long sequence: standard normal frequencies, phases uniform on (0, 2 pi)
+    f = RandomFourierFeatures(3, 4096, sampling="qmc", batch_shape=(2,))
+    assert torch.isfinite(f.omega).all()
+    torch.testing.assert_close(
+        f.omega.mean((0, 1)), torch.zeros(3, dtype=torch.float64), atol=0.01, rtol=0
+    )
+    torch.testing.assert_close(
+        f.omega.std((0, 1)), torch.ones(3, dtype=torch.float64), atol=0.01, rtol=0
+    )
+    assert f.phase.min() >= 0 and f.phase.max() < 2 * torch.pi
+    assert abs(float(f.phase.mean()) - torch.pi) < 0.01
+    assert not torch.equal(f.omega[0], f.omega[1])  # each map scrambled on its own
+
+
+def test_iid_sampling_is_the_default_and_unknown_sampling_is_an_error():
+    a = RandomFourierFeatures(2, 5, generator=torch.Generator().manual_seed(4))
+    b = RandomFourierFeatures(2, 5, sampling="iid", generator=torch.Generator().manual_seed(4))
+    assert torch.equal(a.omega, b.omega) and torch.equal(a.phase, b.phase)
+    with pytest.raises(ValueError, match="sampling must be one of"):
+        RandomFourierFeatures(2, 5, sampling="sobol")

@@ -10,6 +10,14 @@ satisfies ``E[phi(x) . phi(y)] = k(x, y)`` (thesis eq. psi_SE in 3.1). The thesi
 
 A Matern-nu kernel has a multivariate Student-t spectral density with ``2 nu`` degrees of
 freedom, so its frequencies are Gaussian draws divided by ``sqrt(chi2_{2nu} / (2 nu))``.
+
+``sampling="qmc"`` (not in the thesis) draws ``(Omega, b)`` from a scrambled Sobol sequence
+instead of i.i.d. (randomised quasi-Monte Carlo features, Avron et al., JMLR 2016): the
+Gaussian part of ``Omega`` is the inverse normal CDF of the sequence's first ``in_dim``
+coordinates and ``b`` is ``2 pi`` times its last. Each point is still marginally distributed
+as the i.i.d. draw (so ``E[phi(x) . phi(y)] = k(x, y)`` holds as before), but the ``D`` points
+cover the spectral density more evenly, which lowers the error of the kernel approximation at
+the same ``D``. Matern kernels keep an i.i.d. chi-square scale.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ import torch
 from torch import Tensor, nn
 
 KERNELS = ("se", "matern12", "matern32", "matern52")
+SAMPLINGS = ("iid", "qmc")
 _MATERN_DOF = {"matern12": 1, "matern32": 3, "matern52": 5}  # 2 * nu
 
 
@@ -50,6 +59,8 @@ class RandomFourierFeatures(nn.Module):
             ``(*batch_shape, N, D)``.
         generator: the source of the random draws; they are stored as buffers and never
             redrawn, so ``state_dict()`` round-trips and ``.to(device)`` just works.
+        sampling: ``"iid"`` (thesis) or ``"qmc"``, scrambled Sobol points (module docstring);
+            with ``"qmc"`` the generator draws each feature map's scrambling seed.
         dtype: dtype of draws and hyperparameters.
 
     Hyperparameters are stored as logs (``log_lengthscale``, ``log_signal_std``) so gradient
@@ -67,6 +78,7 @@ class RandomFourierFeatures(nn.Module):
         batch_shape: tuple[int, ...] = (),
         generator: torch.Generator | None = None,
         dtype: torch.dtype = torch.float64,
+        sampling: str = "iid",
     ) -> None:
         super().__init__()
         if int(in_dim) < 1:
@@ -75,24 +87,33 @@ class RandomFourierFeatures(nn.Module):
             raise ValueError(f"num_features (D) must be >= 1, received {num_features}")
         if kernel not in KERNELS:
             raise ValueError(f"kernel must be one of {KERNELS}, received {kernel!r}")
+        if sampling not in SAMPLINGS:
+            raise ValueError(f"sampling must be one of {SAMPLINGS}, received {sampling!r}")
         batch_shape = tuple(int(b) for b in batch_shape)
         self.in_dim = int(in_dim)
         self.num_features = int(num_features)
         self.kernel = kernel
+        self.sampling = sampling
         self.batch_shape = batch_shape
         if generator is None:
             generator = torch.Generator().manual_seed(0)
 
         D, d = self.num_features, self.in_dim
-        omega = torch.randn(*batch_shape, D, d, generator=generator, dtype=torch.float64)
+        if sampling == "qmc":
+            omega, phase = _sobol_draws(batch_shape, D, d, generator)
+        else:
+            omega = torch.randn(*batch_shape, D, d, generator=generator, dtype=torch.float64)
         if kernel != "se":
             dof = _MATERN_DOF[kernel]
             # chi2 with an integer number of degrees of freedom: a sum of squared normals.
             chi2 = torch.randn(*batch_shape, D, dof, generator=generator, dtype=torch.float64)
             omega = omega / torch.sqrt(chi2.pow(2).sum(-1, keepdim=True) / dof)
-        phase = (
-            2.0 * math.pi * torch.rand(*batch_shape, D, generator=generator, dtype=torch.float64)
-        )
+        if sampling == "iid":
+            phase = (
+                2.0
+                * math.pi
+                * torch.rand(*batch_shape, D, generator=generator, dtype=torch.float64)
+            )
         self.register_buffer("omega", omega.to(dtype))
         self.register_buffer("phase", phase.to(dtype))
 
@@ -145,5 +166,29 @@ class RandomFourierFeatures(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"in_dim={self.in_dim}, num_features={self.num_features}, kernel={self.kernel!r}, "
-            f"batch_shape={self.batch_shape}"
+            f"batch_shape={self.batch_shape}, sampling={self.sampling!r}"
         )
+
+
+def _sobol_draws(
+    batch_shape: tuple[int, ...], D: int, d: int, generator: torch.Generator
+) -> tuple[Tensor, Tensor]:
+    """``Omega ~ N(0, I)`` ``(*batch_shape, D, d)`` and ``b ~ U(0, 2 pi)`` ``(*batch_shape, D)``
+    from the first ``D`` points of a scrambled Sobol sequence in ``d + 1`` dimensions, one
+    independently scrambled sequence per feature map of the batch."""
+    maps = math.prod(batch_shape)
+    seeds = torch.randint(0, 2**62, (maps,), generator=generator)
+    points = torch.stack(
+        [
+            torch.quasirandom.SobolEngine(d + 1, scramble=True, seed=int(s)).draw(
+                D, dtype=torch.float64
+            )
+            for s in seeds
+        ]
+    )  # (maps, D, d + 1) in [0, 1)
+    # the inverse CDF is infinite at 0; a scrambled point there has probability 0, but keep
+    # it finite anyway
+    u = points[..., :d].clamp(1e-12, 1.0 - 1e-12)
+    omega = torch.special.ndtri(u).reshape(*batch_shape, D, d)
+    phase = (2.0 * math.pi * points[..., d]).reshape(*batch_shape, D)
+    return omega, phase

@@ -43,6 +43,7 @@ class BLRRegressor(nn.Module):
         shared_covariance: one multi-output model instead of O independent ones.
         delta: targets are ``y - x[..., :O]`` (requires ``O <= in_dim``).
         kernel: ``"se"`` or a Matern variant, see :class:`RandomFourierFeatures`.
+        feature_sampling: ``"iid"`` or ``"qmc"``, see :class:`RandomFourierFeatures`.
         lengthscale, signal_std, noise_std: initial (or, with ``fit(fit_hyperparameters=False)``,
             fixed) hyperparameters in normalised units.
         prior_std: ``tau``, the prior std of the weights. The prior function variance is
@@ -65,6 +66,7 @@ class BLRRegressor(nn.Module):
         shared_covariance: bool = False,
         delta: bool = False,
         kernel: str = "se",
+        feature_sampling: str = "iid",
         lengthscale: float = 1.0,
         signal_std: float = 1.0,
         noise_std: float = 0.1,
@@ -118,6 +120,7 @@ class BLRRegressor(nn.Module):
             kernel=kernel,
             batch_shape=(G,),
             generator=gen,
+            sampling=feature_sampling,
         )
         excess = noise_std**2 - noise_std_floor**2
         self.log_noise_excess = nn.Parameter(
