@@ -67,6 +67,11 @@ class PILCOBaseAgent:
         cost_width: float | None = None,
     ) -> None:
         name = type(self).__name__
+        if not hasattr(type(self), "config_class"):
+            raise TypeError(
+                f"{name} is the shared base of the PILCO baselines and cannot run on its own; "
+                "use agents.PILCOAgent or agents.DeepPILCOAgent"
+            )
         if isinstance(env, str):
             self.task = get_task(env)
             self.env = self.task.make_env()

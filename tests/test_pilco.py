@@ -488,3 +488,10 @@ def test_pilco_improves_on_a_short_pendulum_swing_up():
     first = agent.history[0]["eval/mean_return"]
     best = max(h["eval/mean_return"] for h in agent.history[1:])
     assert best > first + 100, [h["eval/mean_return"] for h in agent.history]
+
+
+def test_the_shared_base_agent_refuses_to_run_on_its_own():
+    from agents.pilco_base import PILCOBaseAgent
+
+    with pytest.raises(TypeError, match="cannot run on its own"):
+        PILCOBaseAgent("Pendulum-v1")
