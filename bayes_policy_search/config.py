@@ -177,6 +177,11 @@ class BPSConfig:
     check and the best is kept. Not in the thesis (one warm-started search per epoch). Each
     costs a full ``cmaes.generations`` budget. Why: one search can settle in a basin whose
     policies all fail after the H imagined steps, and a warm start keeps it there"""
+    fitness_draws: Literal["generation", "search"] = "generation"
+    """when the fitness's start states and noise are drawn: afresh for every CMA-ES generation
+    (every candidate of one generation sees the same ones), or once per search, so that the
+    fitness is one deterministic function for the whole search (common random numbers across
+    generations, as PEGASUS, Ng & Jordan 2000). Not in the thesis, which does not say"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100

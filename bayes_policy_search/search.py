@@ -1,7 +1,8 @@
 """Policy search (Algorithm 2, line 5): CMA-ES on the imagined return of thesis eq. 3.3, with
 restarts, restart judging and the incumbent check, on rollout engines it is handed.
 
-Common random numbers: every candidate of a generation sees the same start states and noise.
+Common random numbers: every candidate of a generation sees the same start states and noise
+(with ``config.fitness_draws = "search"``, every candidate of the whole search does).
 The judging of restarts and of the incumbent uses fresh draws, independent of the ones CMA-ES
 selected on, so no score carries the optimiser's selection bias.
 """
@@ -59,10 +60,19 @@ class PolicySearch:
         check against ``x0``. Returns the chosen ``(n,)`` vector and ``cmaes/*`` scalars."""
         c = self.config
         reruns = [0]
+        fixed = None
+        if c.fitness_draws == "search":
+            fixed = (
+                self.sample_starts(c.particles, self.generator),
+                engine.draw_noise(c.particles, self.generator),
+            )
 
         def fitness(thetas: Tensor) -> Tensor:
-            s0 = self.sample_starts(c.particles, self.generator)
-            noise = engine.draw_noise(c.particles, self.generator)
+            if fixed is None:
+                s0 = self.sample_starts(c.particles, self.generator)
+                noise = engine.draw_noise(c.particles, self.generator)
+            else:
+                s0, noise = fixed
             res = engine.evaluate(thetas.to(engine.device), s0, noise)
             reruns[0] += res.float64_rerun
             return res.returns.to(torch.float64)
