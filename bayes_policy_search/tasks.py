@@ -245,7 +245,10 @@ THESIS_TASKS: dict[str, Task] = {
                 "features": 50,
                 "reward_features": 150,
                 "incumbent_horizon": 200,  # the episode length: the check sees past H
-                "restarts": 1,  # a second search from fresh weights per epoch
+                # a second search from fresh weights per epoch; the other tasks keep 0: on
+                # MountainCar it changed no count at 1.9x the time, on InvertedPendulum it did
+                # worse (mountaincar_restarts_1, invertedpendulum_restarts_1; docs/findings.md)
+                "restarts": 1,
             },
         ),
         Task(
