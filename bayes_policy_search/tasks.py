@@ -246,8 +246,9 @@ THESIS_TASKS: dict[str, Task] = {
                 "reward_features": 150,
                 "incumbent_horizon": 200,  # the episode length: the check sees past H
                 # a second search from fresh weights per epoch; the other tasks keep 0: on
-                # MountainCar it changed no count at 1.9x the time, on InvertedPendulum stays fell
-                # from 4 to 0 of 10 (mountaincar_restarts_1, invertedpendulum_restarts_1; docs/findings.md)
+                # MountainCar it changed no count at 1.9x the time, on InvertedPendulum the
+                # stays fell from 4 to 0 of 10 (docs/findings.md; mountaincar_restarts_1,
+                # invertedpendulum_restarts_1)
                 "restarts": 1,
             },
         ),
