@@ -179,9 +179,10 @@ class BPSConfig:
     policies all fail after the H imagined steps, and a warm start keeps it there"""
     fitness_draws: Literal["generation", "search"] = "generation"
     """when the fitness's start states and noise are drawn: afresh for every CMA-ES generation
-    (every candidate of one generation sees the same ones), or once per search, so that the
-    fitness is one deterministic function for the whole search (common random numbers across
-    generations, as PEGASUS, Ng & Jordan 2000). Not in the thesis, which does not say"""
+    (every candidate of one generation sees the same ones), or once per epoch's policy search
+    (the warm-started search and its restarts share them), so that the fitness is one
+    deterministic function for all of it (common random numbers across generations, as
+    PEGASUS, Ng & Jordan 2000). Not in the thesis, which does not say"""
     eval_episodes: int = 10
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
