@@ -207,7 +207,7 @@ def _is_shaped(env: gymnasium.Env) -> bool:
 
 # Thesis chapter 4 settings (DESIGN.md table) as overrides of BPSConfig's defaults, which are
 # Pendulum's. PyBullet: thesis 4.2 uses shared-covariance dynamics; D is not stated there, 100
-# is our choice.
+# is our choice (256 on the double pendulum, below).
 _BULLET: dict[str, Any] = {
     "horizon": 150,
     "particles": 7,
@@ -241,7 +241,8 @@ THESIS_TASKS: dict[str, Task] = {
                 # the dynamics model "remain[s] unchanged" from 4.1.2's, one BLR model of the next
                 # state with 256 features. We keep 50 per output: 4.1.2's model (features=256,
                 # shared_covariance=True) scored no better on seeds 0-9 and costs more per step
-                # (docs/findings.md; pendulum_defaults at cc7ef8c against 7d805d3)
+                # (docs/findings.md; pendulum_defaults at cc7ef8c against 7d805d3), and 200
+                # per output was no better at 2.6x the time (pendulum_features_200)
                 "features": 50,
                 "reward_features": 150,
                 "incumbent_horizon": 200,  # the episode length: the check sees past H
@@ -302,7 +303,12 @@ THESIS_TASKS: dict[str, Task] = {
             target_state=(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0),
             cost_weights=(1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0),
             solved_threshold=9100.0,
-            settings=_BULLET,
+            # 256 dynamics features, the seed code's D, for its 10 inputs (InvertedPendulum's 6
+            # keep 100): final evaluation >= 9100 on 6 of 10 seeds against 3, reach by 10 on 4
+            # against 2, at 2x the time; on InvertedPendulum 256 held on 0 of 4 seeds against
+            # 3 (docs/findings.md; inverteddoublependulum_features_256,
+            # invertedpendulum_features_256)
+            settings=_BULLET | {"features": 256},
         ),
         # Not a thesis task; its true reward is the same cos(pole angle).
         Task(
