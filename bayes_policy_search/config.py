@@ -91,6 +91,12 @@ class BPSConfig:
     """how the random features' frequencies and phases are drawn, for the dynamics and the
     learned reward: iid (thesis) or qmc, a scrambled Sobol sequence (models/features.py),
     which approximates the kernel more closely at the same D"""
+    feature_draws: int = 1
+    """E, draws of the random features of the dynamics and learned reward models, each fitted
+    on the same data with the hyperparameters fitted on the first; the particles of every
+    imagined rollout are dealt round-robin over them (bayes_policy_search/ensemble.py). 1: one
+    draw (the thesis). Not in the thesis; against random features' confidence off the data.
+    Needs particles and eval_particles >= E"""
     fit_iterations: int = 100
     """L-BFGS iterations of the hyperparameter fit per model and epoch"""
     noise_std_floor: float = 1e-2
@@ -204,12 +210,18 @@ class BPSConfig:
             "episodes": 1, "random_episodes": 1, "random_action_hold": 1, "horizon": 1,
             "particles": 1, "features": 1, "reward_features": 1, "fit_iterations": 0,
             "eval_episodes": 0, "eval_particles": 1, "restarts": 0, "max_episode_steps": 1,
-            "incumbent_horizon": 1, "belief_dim": 1,
+            "incumbent_horizon": 1, "belief_dim": 1, "feature_draws": 1,
         }  # fmt: skip
         for name, low in lows.items():
             value = getattr(self, name)
             if value is not None and value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, received {value}")
+        for name in ("particles", "eval_particles"):
+            if getattr(self, name) < self.feature_draws:
+                raise ValueError(
+                    f"{name} ({getattr(self, name)}) must be >= feature_draws "
+                    f"({self.feature_draws}): every feature draw needs a particle"
+                )
         if self.random_episodes > self.episodes:
             raise ValueError(
                 f"random_episodes ({self.random_episodes}) cannot exceed episodes ({self.episodes})"

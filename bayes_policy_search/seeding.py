@@ -24,6 +24,7 @@ STREAMS = (
     "rollouts",
     "random_actions",
     "episodes",
+    "feature_draws",
 )
 """The named streams, in spawn order (a new stream goes at the end, so old ones keep their
 draws)."""

@@ -19,6 +19,7 @@ from torch import Tensor
 from bayes_policy_search.belief import DenseBelief
 from bayes_policy_search.belief_embedding import BeliefEmbedding
 from bayes_policy_search.config import BPSConfig, RewardPrior
+from bayes_policy_search.ensemble import EnsembleEngine
 from bayes_policy_search.evaluation import Episode
 from bayes_policy_search.models import blr, calibration
 from bayes_policy_search.models.regressor import BLRRegressor
@@ -100,6 +101,9 @@ class WorldModel:
             include = [True] + [False] * (self.reward_model is not None)
             gen = seeds.torch("embedding")
             self.embedding = BeliefEmbedding(self.models(), K, gen, include_mean=include)
+        # the other feature draws (config.feature_draws - 1 pairs of dynamics and reward
+        # regressors), refitted with the first's hyperparameters at every fit
+        self.draws: list[tuple[BLRRegressor, BLRRegressor | None]] = []
         self.data: dict[str, list[np.ndarray]] = {k: [] for k in _DATA_KEYS}
         self.fitted = False
         self.fit_episodes = 0  # episodes the current fit has seen
@@ -185,7 +189,10 @@ class WorldModel:
             if model is None:
                 continue
             k = self.variance_scale[name]
-            model.posterior = blr.temper(model._require_posterior(), k.pow(2))
+            others = [d[0] if name == "dynamics" else d[1] for d in self.draws]
+            for m in [model, *others]:
+                assert m is not None
+                m.posterior = blr.temper(m._require_posterior(), k.pow(2))
             for g, v in enumerate(k.tolist()):
                 out[f"model/{name}_variance_scale/{g}"] = v
 
@@ -229,6 +236,7 @@ class WorldModel:
         smooth = self.smooth_steps(obs, act, nxt)
         fit = self.dynamics.fit(x[smooth], nxt[smooth], iterations=c.fit_iterations)
         out = {"model/dynamics_fit_nll": fit.nll_per_point}
+        reward_data = None
         if c.imagined_boundary:
             out["model/dynamics_boundary_steps"] = float((~smooth).sum())
         if self.reward_model is not None:
@@ -251,6 +259,7 @@ class WorldModel:
                     self.reward_model = self._make_reward_model(None)
                     fit = self.reward_model.fit(xr, y, iterations=c.fit_iterations)
             out["model/reward_fit_nll"] = fit.nll_per_point
+            reward_data = (xr, y)
             if c.reward_prior is not None:
                 out["model/reward_prior_rejected"] = float(self.prior_rejected)
             if ends is not None:
@@ -261,20 +270,57 @@ class WorldModel:
                 out["model/terminal_bonus_mean"] = self.terminal_bonus[0]
                 out["model/terminal_bonus_sd"] = math.sqrt(self.terminal_bonus[1])
                 out["model/terminal_steps"] = float(ends.sum())
+        self._fit_draws(x[smooth], nxt[smooth], reward_data)
         if c.variance_recalibration is not None:
             self._temper(out)
         self.fitted, self.fit_episodes = True, self.num_episodes
         return out
 
+    def _draw_seeds(self) -> np.ndarray:
+        """``(E - 1, 2)`` feature seeds of the other draws' dynamics and reward models."""
+        rng = np.random.default_rng(self.seeds.int("feature_draws"))
+        return rng.integers(0, 2**62, size=(self.config.feature_draws - 1, 2))
+
+    def _fit_draws(self, x: Tensor, y: Tensor, reward_data: tuple[Tensor, Tensor] | None) -> None:
+        """Refit the other feature draws (``config.feature_draws``) on the data the first was
+        fitted on, with its hyperparameters (ensemble.py)."""
+        self.draws = []
+        for seed_dyn, seed_rew in self._draw_seeds():
+            dyn = self.dynamics.redrawn(int(seed_dyn))
+            dyn.fit(x, y, fit_hyperparameters=False)
+            rew = None
+            if self.reward_model is not None:
+                assert reward_data is not None
+                rew = self.reward_model.redrawn(int(seed_rew))
+                rew.fit(*reward_data, fit_hyperparameters=False)
+            self.draws.append((dyn, rew))
+
     # ------------------------------------------------------------------ imagined rollouts
     def rollout_engine(
         self, policy: PopulationPolicy, horizon: int, device: torch.device
+    ) -> RolloutEngine | EnsembleEngine:
+        """The batched rollout engine (thesis eq. 3.3) on the fitted models; with
+        ``config.feature_draws`` > 1, an :class:`EnsembleEngine` over the draws."""
+        engines = [
+            self._engine(dyn, rew, policy, horizon, device)
+            for dyn, rew in [(self.dynamics, self.reward_model), *self.draws]
+        ]
+        if len(engines) != self.config.feature_draws:
+            raise RuntimeError("the feature draws are not fitted: call fit() first")
+        return engines[0] if len(engines) == 1 else EnsembleEngine(engines)
+
+    def _engine(
+        self,
+        dynamics: BLRRegressor,
+        reward_model: BLRRegressor | None,
+        policy: PopulationPolicy,
+        horizon: int,
+        device: torch.device,
     ) -> RolloutEngine:
-        """The batched rollout engine (thesis eq. 3.3) on the fitted models."""
         c = self.config
         return RolloutEngine(
-            self.dynamics, policy, horizon=horizon, gamma=c.gamma, reward_model=self.reward_model,
-            reward_fn=self.reward_fn if self.reward_model is None else None,
+            dynamics, policy, horizon=horizon, gamma=c.gamma, reward_model=reward_model,
+            reward_fn=self.reward_fn if reward_model is None else None,
             reward_inputs=c.reward_inputs, sample_reward=c.sample_reward,
             track_belief=c.belief_tracking, embedding=self.embedding, state_low=self.state_low,
             state_high=self.state_high,
@@ -286,7 +332,7 @@ class WorldModel:
 
     def search_engines(
         self, policy: PopulationPolicy, device: Any = "cpu"
-    ) -> tuple[RolloutEngine, RolloutEngine]:
+    ) -> tuple[RolloutEngine | EnsembleEngine, RolloutEngine | EnsembleEngine]:
         """The engines of one epoch's search: the fitness over H steps, and the incumbent
         check's judge over ``config.incumbent_horizon`` steps (the same engine where equal)."""
         c = self.config
@@ -393,6 +439,9 @@ class WorldModel:
             "terminal_bonus": self.terminal_bonus,
             "variance_scale": dict(self.variance_scale),
             "fit_episodes": self.fit_episodes,
+            "draws": [
+                (d.state_dict(), None if r is None else r.state_dict()) for d, r in self.draws
+            ],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -412,6 +461,22 @@ class WorldModel:
         self.fit_episodes = int(state.get("fit_episodes", len(self.data["obs"])))
         if state.get("terminal_bonus") is not None:
             self.terminal_bonus = tuple(float(v) for v in state["terminal_bonus"])
+        self.draws = []
+        saved = state.get("draws", [])  # none in checkpoints from before feature_draws
+        if saved:
+            if len(saved) != self.config.feature_draws - 1:
+                raise ValueError(
+                    f"the checkpoint holds {len(saved) + 1} feature draws but the config "
+                    f"asks for {self.config.feature_draws}"
+                )
+            for (seed_dyn, seed_rew), (dyn_state, rew_state) in zip(self._draw_seeds(), saved):
+                dyn = self.dynamics.redrawn(int(seed_dyn))
+                dyn.load_state_dict(dyn_state)
+                rew = None
+                if self.reward_model is not None:
+                    rew = self.reward_model.redrawn(int(seed_rew))
+                    rew.load_state_dict(rew_state)
+                self.draws.append((dyn, rew))
 
 
 def terminal_bonus_posterior(

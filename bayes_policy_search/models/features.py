@@ -98,29 +98,42 @@ class RandomFourierFeatures(nn.Module):
         if generator is None:
             generator = torch.Generator().manual_seed(0)
 
-        D, d = self.num_features, self.in_dim
-        if sampling == "qmc":
+        omega, phase = self._draw(generator)
+        self.register_buffer("omega", omega.to(dtype))
+        self.register_buffer("phase", phase.to(dtype))
+
+        ls = _as_positive("lengthscale", lengthscale, (*batch_shape, self.in_dim))
+        sf = _as_positive("signal_std", signal_std, batch_shape)
+        self.log_lengthscale = nn.Parameter(ls.log().to(dtype))
+        self.log_signal_std = nn.Parameter(sf.log().to(dtype))
+
+    def _draw(self, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """Fresh ``(Omega (*batch_shape, D, in_dim), b (*batch_shape, D))`` from ``generator``."""
+        D, d, batch_shape = self.num_features, self.in_dim, self.batch_shape
+        if self.sampling == "qmc":
             omega, phase = _sobol_draws(batch_shape, D, d, generator)
         else:
             omega = torch.randn(*batch_shape, D, d, generator=generator, dtype=torch.float64)
-        if kernel != "se":
-            dof = _MATERN_DOF[kernel]
+        if self.kernel != "se":
+            dof = _MATERN_DOF[self.kernel]
             # chi2 with an integer number of degrees of freedom: a sum of squared normals.
             chi2 = torch.randn(*batch_shape, D, dof, generator=generator, dtype=torch.float64)
             omega = omega / torch.sqrt(chi2.pow(2).sum(-1, keepdim=True) / dof)
-        if sampling == "iid":
+        if self.sampling == "iid":
             phase = (
                 2.0
                 * math.pi
                 * torch.rand(*batch_shape, D, generator=generator, dtype=torch.float64)
             )
-        self.register_buffer("omega", omega.to(dtype))
-        self.register_buffer("phase", phase.to(dtype))
+        return omega, phase
 
-        ls = _as_positive("lengthscale", lengthscale, (*batch_shape, d))
-        sf = _as_positive("signal_std", signal_std, batch_shape)
-        self.log_lengthscale = nn.Parameter(ls.log().to(dtype))
-        self.log_signal_std = nn.Parameter(sf.log().to(dtype))
+    @torch.no_grad()
+    def redraw_(self, generator: torch.Generator) -> None:
+        """Replace ``Omega`` and ``b`` by fresh draws from ``generator`` (in place), keeping
+        the kernel, its hyperparameters and the sampling scheme."""
+        omega, phase = self._draw(generator)
+        self.omega.copy_(omega)
+        self.phase.copy_(phase)
 
     @property
     def lengthscale(self) -> Tensor:

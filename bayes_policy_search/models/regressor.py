@@ -16,6 +16,7 @@ deterministic data.
 from __future__ import annotations
 
 import math
+from copy import deepcopy
 from dataclasses import dataclass
 
 import torch
@@ -351,6 +352,19 @@ class BLRRegressor(nn.Module):
         mean = self.outputs(x2, mean_n)
         var = var_n * self.y_std.pow(2)
         return mean.reshape(*lead, self.out_dim), var.reshape(*lead, self.out_dim)
+
+    def redrawn(self, seed: int) -> BLRRegressor:
+        """A copy with fresh random features drawn from ``seed`` (the same kernel,
+        hyperparameters, bounds and normalisation) and no posterior: another Monte Carlo
+        approximation of the same GP, to be fitted with ``fit_hyperparameters=False``
+        (``BPSConfig.feature_draws``)."""
+        posterior, self.posterior = self.posterior, None
+        try:
+            copy = deepcopy(self)
+        finally:
+            self.posterior = posterior
+        copy.features.redraw_(torch.Generator().manual_seed(int(seed)))
+        return copy
 
     # ------------------------------------------------------------------ state
     def get_extra_state(self) -> dict:
