@@ -126,3 +126,11 @@ def test_train_script_workers_flag(tmp_path):
     bad = subprocess.run(tiny_train_cmd(tmp_path, 2, 2, "--workers", "0"), capture_output=True)
     assert bad.returncode != 0 and bad.stderr.decode().strip().count("\n") == 0
     assert b"--workers must be >= 1" in bad.stderr
+
+
+def test_two_workers_split_a_feature_draw_ensemble():
+    """The ensemble engine (feature_draws) goes to the workers whole: the same learning."""
+    one = _learn("Pendulum-v1", 1, feature_draws=2)
+    two = _learn("Pendulum-v1", 2, feature_draws=2)
+    assert _history(two) == _history(one)
+    assert torch.equal(two.policy.get_flat(), one.policy.get_flat())
