@@ -32,6 +32,7 @@ The comparison named ``summary`` is not drawn: it names the experiments of the h
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import statistics
@@ -128,6 +129,8 @@ class Comparison:
     name: str
     title: str
     experiments: tuple[str, ...]
+    kept_incumbents: bool = False
+    """add the table of :func:`kept_incumbent_changes` (key ``kept_incumbents = true``)"""
 
 
 def load_comparisons(experiments_dir: str | os.PathLike | None) -> list[Comparison]:
@@ -147,15 +150,21 @@ def load_comparisons(experiments_dir: str | os.PathLike | None) -> list[Comparis
             d = tomllib_module().loads(path.read_text())
         except Exception as e:
             raise ValueError(f"{where}: not valid TOML ({str(e).splitlines()[0]})") from None
-        unknown = sorted(set(d) - {"title", "experiments"})
+        unknown = sorted(set(d) - {"title", "experiments", "kept_incumbents"})
         if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; it takes title, experiments")
+            raise ValueError(
+                f"{where}: unknown key(s) {unknown}; it takes title, experiments, kept_incumbents"
+            )
+        kept = d.get("kept_incumbents", False)
+        if not isinstance(kept, bool):
+            raise ValueError(f"{where}: kept_incumbents must be true or false")
         names = d.get("experiments")
         if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
             raise ValueError(f"{where}: experiments must be a non-empty list of names")
         if not _NAME_RE.match(path.stem):
             raise ValueError(f"{where}: the name may hold letters, digits, _ and - only")
-        out.append(Comparison(path.stem, str(d.get("title", path.stem)), tuple(names)))
+        title = str(d.get("title", path.stem))
+        out.append(Comparison(path.stem, title, tuple(names), kept_incumbents=kept))
     return out
 
 
@@ -218,9 +227,47 @@ def comparison_section(
             cells.append(f"{median([s.wall_s for s in summaries]):.0f}")
             lines.append("| " + " | ".join(cells) + " |")
         lines += ["", f"Rows: {commits([r for n in present for r in by_name[n]])}."]
+        if comp.kept_incumbents:
+            lines += ["", *kept_incumbent_table({n: by_name[n] for n in present})]
     if missing:
         lines += ["", f"Not run yet: {', '.join(missing)}."]
     return "\n".join(lines)
+
+
+def kept_incumbent_changes(rows: Sequence[Mapping[str, Any]]) -> list[float]:
+    """For every episode whose policy the incumbent check kept (``cmaes/kept_incumbent`` is
+    1: the previous episode's weights ran again), the change of the evaluation mean return
+    from the previous episode's, when the same weights were evaluated under the previous
+    fit. With the belief input off the policy is a function of the state alone, so every
+    change is 0; with it on, the refitted models change what the same weights do."""
+    out = []
+    for row in rows:
+        history = row["history"]
+        for before, entry in itertools.pairwise(history):
+            if entry.get("cmaes/kept_incumbent") == 1.0:
+                out.append(float(entry["eval/mean_return"]) - float(before["eval/mean_return"]))
+    return out
+
+
+def kept_incumbent_table(by_name: Mapping[str, Sequence[Mapping[str, Any]]]) -> list[str]:
+    """Markdown lines: per experiment, the episodes whose policy the incumbent check kept, how
+    many of them evaluate exactly as the episode before, and the median and the largest fall
+    of the change (:func:`kept_incumbent_changes`)."""
+    lines = [
+        "Episodes whose policy the incumbent check kept, and the change of their evaluation "
+        "from the episode before (the same weights under the previous fit):",
+        "",
+        "| experiment | kept | unchanged | median change | largest fall |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, rows in by_name.items():
+        d = kept_incumbent_changes(rows)
+        if not d:
+            lines.append(f"| {name} | 0 |  |  |  |")
+            continue
+        same = sum(abs(x) <= 1e-9 for x in d)
+        lines.append(f"| {name} | {len(d)} | {same} | {num(median(d))} | {num(min(min(d), 0.0))} |")
+    return lines
 
 
 def experiment_section(rows: Sequence[Mapping[str, Any]], spec: ExperimentSpec) -> str:

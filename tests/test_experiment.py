@@ -17,6 +17,7 @@ from agents.runner import experiment_status, resolve_config, run_experiment
 from bayes_policy_search.experiment import ExperimentMismatchError, list_specs, load_spec
 from bayes_policy_search.report import (
     collect_rows,
+    kept_incumbent_changes,
     load_comparisons,
     markdown_sections,
     write_figures,
@@ -348,6 +349,36 @@ def test_report_comparison_section(smoke_results, tmp_path):
         (experiments / "comparisons" / "pair.toml").write_text(bad)
         with pytest.raises(ValueError, match=re.escape(message)):
             load_comparisons(experiments)
+
+
+def test_kept_incumbent_table(smoke_results, tmp_path):
+    """Kept incumbents: the evaluation change from the episode before, against a hand count."""
+
+    def row(evals, kept):
+        history = [{"episode": i + 1, "eval/mean_return": v} for i, v in enumerate(evals)]
+        for entry, k in zip(history, kept):
+            if k is not None:
+                entry["cmaes/kept_incumbent"] = k
+        return {"history": history}
+
+    rows = [
+        row([-900.0, -300.0, -300.0, -420.0], [None, None, 1.0, 1.0]),  # 0, then -120
+        row([-900.0, -150.0, -140.0, -140.0], [None, None, 0.0, 1.0]),  # 0
+    ]
+    assert kept_incumbent_changes(rows) == [0.0, -120.0, 0.0]
+    _, _, smoke, _ = smoke_results
+    experiments = _with_comparison(
+        tmp_path, 'title = "Kept"\nexperiments = ["smoke", "fake"]\nkept_incumbents = true\n'
+    )
+    fake = [{**smoke[0], "experiment": "fake", **r} for r in rows]
+    text = markdown_sections({"smoke": smoke, "fake": fake}, experiments)["pair"]
+    assert "| fake | 3 | 2 | 0.0 | -120.0 |" in text
+    assert "| experiment | kept | unchanged | median change | largest fall |" in text
+    (experiments / "comparisons" / "pair.toml").write_text(
+        'experiments = ["smoke"]\nkept_incumbents = 1\n'
+    )
+    with pytest.raises(ValueError, match="kept_incumbents must be true or false"):
+        load_comparisons(experiments)
 
 
 def _median_eval(rows, episode: int) -> str:
