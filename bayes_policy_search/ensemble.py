@@ -12,8 +12,8 @@ round-robin over E engines, one per draw (particle p on draw p mod E), so the im
 return averages over the draws as it averages over the posterior. Not in the thesis.
 
 Every particle keeps its own belief (thesis eq. 3.3) in its draw's feature basis; the belief
-embedding's random projections are shared by the draws (its statistics are whitened by each
-draw's posterior, so they have the same scale in every draw).
+embedding's random projections are shared by the draws and applied to each particle's own
+belief, while a real episode's belief (``predict``) is the first draw's.
 """
 
 from __future__ import annotations
