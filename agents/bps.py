@@ -212,19 +212,27 @@ class BayesPolicySearchAgent:
         scalars["time/fit_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         engine, judge = self.world.search_engines(self.policy, self.device)
+        # before the first policy episode the incumbent is the random initialisation, which
+        # no evidence chose, so there is no check
+        check = c.keep_incumbent and self.num_episodes > c.random_episodes
+        incumbent = self.world.incumbent_engine(self.policy, self.device) if check else None
         if self.workers > 1:  # the candidates of each generation split over processes
             self._pool = self._pool or RolloutWorkers(self.workers)
             shared = self._pool.share(engine)
             judge = shared if judge is engine else self._pool.share(judge, "judge")
             engine = shared
+            if incumbent is not None:
+                incumbent = self._pool.share(incumbent, "incumbent")
         x0 = self.policy.get_flat()
-        # before the first policy episode the incumbent is the random initialisation, which
-        # no evidence chose, so there is no check
-        check = c.keep_incumbent and self.num_episodes > c.random_episodes
         theta, found = self.search.run(
-            x0, engine, judge, check_incumbent=check, on_generation=self._on_generation
-        )
+            x0, engine, judge, check_incumbent=check, on_generation=self._on_generation,
+            incumbent_engine=incumbent,
+        )  # fmt: skip
         self.policy.set_flat(theta)
+        kept = found.get("cmaes/kept_incumbent", 0.0) == 1.0
+        self.world.choose_policy_models(kept)
+        if kept and incumbent is not None:
+            engine = incumbent  # the kept policy's imagined return (horizon_returns) too
         scalars.update(found)
         scalars["time/optimise_s"] = time.perf_counter() - t1
         t2 = time.perf_counter()

@@ -173,6 +173,12 @@ class BPSConfig:
     beats the incumbent's by more than this many standard errors of the difference (the
     particle-wise differences: both run on the same starts and noise). 0: the higher return
     wins. Not in the thesis; a guard against replacing a policy on Monte Carlo noise"""
+    incumbent_own_fit: bool = False
+    """with ``keep_incumbent`` and the belief input on: a kept incumbent's belief input goes on
+    tracking the posteriors of the fit it was chosen under (in the check's imagined rollouts
+    and in real episodes), so that a kept policy behaves as when it was chosen; a newly chosen
+    policy's tracks the current fit. Off: every policy's input tracks the current fit, and a
+    refit changes what a kept policy does (docs/findings.md). Not in the thesis"""
     incumbent_horizon: int | None = None
     """imagined steps of the incumbent check (None: ``horizon``). Longer than H, it judges the
     two policies on more of the episode than the fitness sees (Pendulum: 200, its episode)"""

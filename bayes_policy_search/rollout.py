@@ -80,6 +80,10 @@ class RolloutEngine:
             :class:`~bayes_policy_search.belief.TrackedPosterior`): ``"auto"`` (the fused numba
             kernel on the CPU with one torch thread, torch ops otherwise), ``"fused"`` or
             ``"torch"``.
+        input_models: the fitted regressors (dynamics, then reward if learned) whose
+            per-particle posteriors the embedding sees, tracked with the same imagined
+            transitions as the simulating models' (``BPSConfig.incumbent_own_fit``: the fit a
+            kept policy was chosen under); None: the simulating models' own posteriors.
     """
 
     def __init__(
@@ -103,6 +107,7 @@ class RolloutEngine:
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
         kernel: str = "auto",
+        input_models: list[BLRRegressor] | None = None,
     ) -> None:
         if int(horizon) < 1:
             raise ValueError(f"horizon must be >= 1, received {horizon}")
@@ -149,14 +154,17 @@ class RolloutEngine:
                 f"{terminal_bonus} with terminal_fn {terminal_fn}"
             )
         self.terminal_bonus = terminal_bonus
+        if input_models is not None:
+            _check_input_models(input_models, dynamics, reward_model, embedding)
+        self.input_models = None if input_models is None else list(input_models)
         self._float64_fallback = False
         # history buffers, reused from one evaluate to the next (one dict per tracked model)
-        self._workspace: dict[str, dict] = {"dynamics": {}, "reward": {}}
+        self._workspace: dict[str, dict] = _empty_workspace()
 
     def __getstate__(self) -> dict:
         """Pickled without the history buffers (rebuilt on first use), for worker processes."""
         state = dict(self.__dict__)
-        state["_workspace"] = {"dynamics": {}, "reward": {}}
+        state["_workspace"] = _empty_workspace()
         return state
 
     # ------------------------------------------------------------------ noise
@@ -248,6 +256,13 @@ class RolloutEngine:
                 workspace=self._workspace["reward"], **hist,
             )  # fmt: skip
             beliefs.append(rew)
+        inputs = beliefs  # the posteriors the embedding sees
+        if self.input_models is not None and self.embedding is not None:
+            ws_in = self._workspace
+            inputs = [
+                TrackedPosterior(m, B, capacity=cap, track=self.track_belief, workspace=ws, **hist)
+                for m, ws in zip(self.input_models, (ws_in["input0"], ws_in["input1"]))
+            ]
         dyn_eps = _expand_noise(noise.dynamics.to(**kw), C)  # (H, G, B, M), shared over C
         rew_eps = None if noise.reward is None else _expand_noise(noise.reward.to(**kw), C)
         low, high = self.state_low, self.state_high
@@ -268,7 +283,7 @@ class RolloutEngine:
         for t in range(H):
             e = None
             if self.embedding is not None:
-                e = self.embedding(beliefs).reshape(C, P, -1).to(pdtype)
+                e = self.embedding(inputs).reshape(C, P, -1).to(pdtype)
             a = self.policy.population_forward(thetas, s.reshape(C, P, -1).to(pdtype), e)
             a = a.reshape(B, -1).to(torch.float64)
             if not torch.isfinite(a).all():
@@ -309,6 +324,8 @@ class RolloutEngine:
                     alive = alive - ends
                 if self.boundary_fn is not None:  # at a wall: this step's reward, then none
                     alive = alive * torch.logical_not(self.boundary_fn(s, a, s_next))
+            if inputs is not beliefs:
+                self._observe_inputs(inputs, x, s_next)
             total += self.discounts[t] * r
             if record:
                 states.append(s_next.reshape(C, P, -1))
@@ -321,7 +338,45 @@ class RolloutEngine:
             result.states = torch.stack(states, 2)
             result.actions = torch.stack(actions, 2)
             result.rewards = torch.stack(rewards, 2)
-        return result, all(b.float32_trusted for b in beliefs)
+        tracked = beliefs if inputs is beliefs else beliefs + inputs
+        return result, all(b.float32_trusted for b in tracked)
+
+    def _observe_inputs(self, inputs: list[TrackedPosterior], x: Tensor, s_next: Tensor) -> None:
+        """BayesUpdate of the input models' posteriors with the imagined transition
+        ``x = [s, a] -> s_next``, as a real episode's belief under those models would take
+        it (``WorldModel.observe``). The reward posterior takes its own prediction (zero
+        residual): only its covariance enters the embedding."""
+        assert self.input_models is not None
+        dyn = self.input_models[0]
+        pred = inputs[0].predict(inputs[0].features(x))
+        inputs[0].observe(pred, dyn.grouped(dyn.targets(x, s_next)))
+        if len(inputs) > 1:
+            xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
+            pred_r = inputs[1].predict(inputs[1].features(xr))
+            inputs[1].observe(pred_r, pred_r.mean)
+
+
+def _empty_workspace() -> dict[str, dict]:
+    return {"dynamics": {}, "reward": {}, "input0": {}, "input1": {}}
+
+
+def _check_input_models(
+    models: list[BLRRegressor],
+    dynamics: BLRRegressor,
+    reward_model: BLRRegressor | None,
+    embedding: BeliefEmbedding | None,
+) -> None:
+    """Input models must be laid out as the simulating ones, so the embedding fits both."""
+    sim = [dynamics] + ([reward_model] if reward_model is not None else [])
+    shape = lambda m: (m.in_dim, m.out_dim, m.num_groups, m.num_features)  # noqa: E731
+    if [shape(m) for m in models] != [shape(m) for m in sim]:
+        raise ValueError(
+            "input_models must match the simulating models (dynamics, then the learned "
+            f"reward) in inputs, outputs, groups and features: {[shape(m) for m in models]} "
+            f"against {[shape(m) for m in sim]}"
+        )
+    if embedding is None:
+        raise ValueError("input_models need a belief embedding (the policy's belief input)")
 
 
 def _expand_noise(eps: Tensor, C: int) -> Tensor:

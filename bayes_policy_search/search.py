@@ -54,10 +54,13 @@ class PolicySearch:
         *,
         check_incumbent: bool,
         on_generation: Callable[[dict[str, Any]], None] | None = None,
+        incumbent_engine: RolloutEngine | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """CMA-ES from ``x0 (n,)`` (warm start) plus ``config.restarts`` searches from fresh
         weights, the best judged on ``judge_engine``; then, with ``check_incumbent``, the
-        check against ``x0``. Returns the chosen ``(n,)`` vector and ``cmaes/*`` scalars."""
+        check against ``x0`` (run on ``incumbent_engine`` where given: see
+        :meth:`incumbent_check`). Returns the chosen ``(n,)`` vector and ``cmaes/*``
+        scalars."""
         c = self.config
         reruns = [0]
         fixed = None
@@ -93,7 +96,9 @@ class PolicySearch:
             theta, check = self.select_restart(theta, restarts, judge_engine)
             scalars.update(check)
         if check_incumbent:
-            theta, check = self.incumbent_check(x0.to(torch.float64), theta, judge_engine)
+            theta, check = self.incumbent_check(
+                x0.to(torch.float64), theta, judge_engine, incumbent_engine
+            )
             scalars.update(check)
         last = result.history[-1]
         scalars.update(
@@ -117,12 +122,31 @@ class PolicySearch:
         return engine.evaluate(stacked, s0, noise).particle_returns.cpu()
 
     def incumbent_check(
-        self, incumbent: Tensor, candidate: Tensor, engine: RolloutEngine
+        self,
+        incumbent: Tensor,
+        candidate: Tensor,
+        engine: RolloutEngine,
+        incumbent_engine: RolloutEngine | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """The better of two flat policies (``config.keep_incumbent``). Ties go to the
         candidate; with ``config.incumbent_margin`` > 0 it must win by that many standard
-        errors of the particle-wise difference (both run on the same starts and noise)."""
-        returns = self.judge([incumbent, candidate], engine)  # (2, P)
+        errors of the particle-wise difference (both run on the same starts and noise). With
+        ``incumbent_engine`` the incumbent runs there (its belief input on the fit it was
+        chosen under, ``config.incumbent_own_fit``), on the same starts and noise."""
+        if incumbent_engine is None:
+            returns = self.judge([incumbent, candidate], engine)  # (2, P)
+        else:
+            P = self.config.eval_particles
+            s0 = self.sample_starts(P, self.generator)
+            noise = engine.draw_noise(P, self.generator)
+            returns = torch.cat(
+                [
+                    e.evaluate(
+                        t.reshape(1, -1).to(e.device, torch.float64), s0, noise
+                    ).particle_returns.cpu()
+                    for e, t in ((incumbent_engine, incumbent), (engine, candidate))
+                ]
+            )
         inc_ret, cand_ret = returns.mean(-1).tolist()
         diff = returns[1] - returns[0]
         se = float(diff.std() / math.sqrt(diff.numel())) if diff.numel() > 1 else 0.0

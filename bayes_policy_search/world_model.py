@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from copy import deepcopy
 from typing import Any
 
 import numpy as np
@@ -104,6 +105,10 @@ class WorldModel:
         # the other feature draws (config.feature_draws - 1 pairs of dynamics and reward
         # regressors), refitted with the first's hyperparameters at every fit
         self.draws: list[tuple[BLRRegressor, BLRRegressor | None]] = []
+        # copies of the models of the fit the running policy was chosen under, whose
+        # posteriors its belief input tracks (config.incumbent_own_fit); None: the current fit
+        self.policy_models: list[BLRRegressor] | None = None
+        self.policy_prior_rejected = False  # whether that fit's reward prior was rejected
         self.data: dict[str, list[np.ndarray]] = {k: [] for k in _DATA_KEYS}
         self.fitted = False
         self.fit_episodes = 0  # episodes the current fit has seen
@@ -120,6 +125,24 @@ class WorldModel:
     # ------------------------------------------------------------------ models and data
     def models(self) -> list[BLRRegressor]:
         return [self.dynamics] + ([self.reward_model] if self.reward_model is not None else [])
+
+    def belief_models(self) -> list[BLRRegressor]:
+        """The models whose posteriors the policy's belief input tracks: the fit the running
+        policy was chosen under (:meth:`choose_policy_models`), else the current fit."""
+        return self.models() if self.policy_models is None else self.policy_models
+
+    def choose_policy_models(self, kept_incumbent: bool) -> None:
+        """After a policy search: a newly chosen policy's belief input tracks (copies of) the
+        current fit; a kept incumbent's keeps the fit it was chosen under, so that it behaves
+        as when it was chosen and as the incumbent check judged it
+        (``config.incumbent_own_fit``; off: every policy's input tracks the current fit).
+        Not in the thesis, whose Algorithm 2 keeps no policy from one epoch to the next."""
+        if not (self.config.incumbent_own_fit and self.embedding is not None):
+            return
+        if kept_incumbent and self.policy_models is not None:
+            return
+        self.policy_models = [deepcopy(m) for m in self.models()]
+        self.policy_prior_rejected = self.prior_rejected
 
     @property
     def belief_dim(self) -> int:
@@ -297,12 +320,18 @@ class WorldModel:
 
     # ------------------------------------------------------------------ imagined rollouts
     def rollout_engine(
-        self, policy: PopulationPolicy, horizon: int, device: torch.device
+        self,
+        policy: PopulationPolicy,
+        horizon: int,
+        device: torch.device,
+        input_models: list[BLRRegressor] | None = None,
     ) -> RolloutEngine | EnsembleEngine:
         """The batched rollout engine (thesis eq. 3.3) on the fitted models; with
-        ``config.feature_draws`` > 1, an :class:`EnsembleEngine` over the draws."""
+        ``config.feature_draws`` > 1, an :class:`EnsembleEngine` over the draws. With
+        ``input_models``, the policy's belief input tracks those models' posteriors
+        (:class:`RolloutEngine`)."""
         engines = [
-            self._engine(dyn, rew, policy, horizon, device)
+            self._engine(dyn, rew, policy, horizon, device, input_models)
             for dyn, rew in [(self.dynamics, self.reward_model), *self.draws]
         ]
         if len(engines) != self.config.feature_draws:
@@ -316,6 +345,7 @@ class WorldModel:
         policy: PopulationPolicy,
         horizon: int,
         device: torch.device,
+        input_models: list[BLRRegressor] | None = None,
     ) -> RolloutEngine:
         c = self.config
         return RolloutEngine(
@@ -328,6 +358,7 @@ class WorldModel:
             boundary_fn=self.boundary_fn if c.imagined_boundary else None,
             terminal_bonus=self.terminal_bonus,
             dtype=torch.float64 if c.rollout_dtype == "float64" else torch.float32, device=device,
+            input_models=input_models,
         )  # fmt: skip
 
     def search_engines(
@@ -340,6 +371,17 @@ class WorldModel:
         if not c.incumbent_horizon or c.incumbent_horizon == c.horizon:
             return engine, engine
         return engine, self.rollout_engine(policy, c.incumbent_horizon, device)
+
+    def incumbent_engine(
+        self, policy: PopulationPolicy, device: Any = "cpu"
+    ) -> RolloutEngine | EnsembleEngine | None:
+        """The incumbent check's engine for the running policy, whose belief input tracks
+        the fit it was chosen under (``config.incumbent_own_fit``); None where that is the
+        judge itself (option off, no belief input, or no policy chosen yet)."""
+        if self.policy_models is None:
+            return None
+        horizon = self.config.incumbent_horizon or self.config.horizon
+        return self.rollout_engine(policy, horizon, device, self.policy_models)
 
     def sample_start_states(self, num: int, generator: torch.Generator) -> Tensor:
         """``(num, S)`` start states of imagined rollouts: draws of the reset distribution
@@ -366,8 +408,9 @@ class WorldModel:
 
     # ------------------------------------------------------------------ real-episode beliefs
     def initial_beliefs(self, batch: int | None = None) -> list[DenseBelief]:
-        """The fitted posteriors, one belief per model (``batch`` lockstep episodes)."""
-        return [DenseBelief(m, batch=batch) for m in self.models()]
+        """The fitted posteriors of :meth:`belief_models`, one belief per model (``batch``
+        lockstep episodes)."""
+        return [DenseBelief(m, batch=batch) for m in self.belief_models()]
 
     @torch.no_grad()
     def observe(self, beliefs: list[DenseBelief], s: Tensor, a: Tensor, s_next: Tensor) -> None:
@@ -377,7 +420,7 @@ class WorldModel:
         input (:meth:`DenseBelief.observe_input`), which is all of it the embedding uses."""
         x = torch.cat([s, a], -1)
         dyn = beliefs[0]
-        t = self.dynamics.targets(x, s_next)
+        t = dyn.model.targets(x, s_next)
         dyn.observe_raw(x if dyn.batched else x[0], t if dyn.batched else t[0])
         if len(beliefs) > 1:
             xr = self.reward_input(x, s_next)
@@ -442,6 +485,10 @@ class WorldModel:
             "draws": [
                 (d.state_dict(), None if r is None else r.state_dict()) for d, r in self.draws
             ],
+            "policy_models": None
+            if self.policy_models is None
+            else [m.state_dict() for m in self.policy_models],
+            "policy_prior_rejected": self.policy_prior_rejected,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -461,6 +508,22 @@ class WorldModel:
         self.fit_episodes = int(state.get("fit_episodes", len(self.data["obs"])))
         if state.get("terminal_bonus") is not None:
             self.terminal_bonus = tuple(float(v) for v in state["terminal_bonus"])
+        self.policy_models = None
+        self.policy_prior_rejected = bool(state.get("policy_prior_rejected", False))
+        saved_models = state.get("policy_models")  # none before config.incumbent_own_fit
+        if saved_models is not None:
+            models = [deepcopy(self.dynamics)]
+            if self.reward_model is not None:
+                prior = None if self.policy_prior_rejected else self.config.reward_prior
+                models.append(self._make_reward_model(prior))
+            if len(models) != len(saved_models):
+                raise ValueError(
+                    f"the checkpoint's policy input holds {len(saved_models)} models but this "
+                    f"config has {len(models)}: load it with the config it was saved with"
+                )
+            for m, m_state in zip(models, saved_models):
+                m.load_state_dict(m_state)
+            self.policy_models = models
         self.draws = []
         saved = state.get("draws", [])  # none in checkpoints from before feature_draws
         if saved:
