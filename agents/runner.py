@@ -25,6 +25,7 @@ from bayes_policy_search.rows import (
     ROW_SCHEMA,
     canonical,
     config_sha,
+    cpu,
     episode_records,
     git_state,
     one_line,
@@ -132,7 +133,9 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
       ``config_sha``: the first 12 hex digits of the sha256 of agent, env, episodes and config
     - ``spec``: the experiment spec as run (:meth:`ExperimentSpec.to_dict`)
     - ``versions``: python, torch, numpy, cma, gymnasium, stable_baselines3,
-      bayes_policy_search (None where not installed); ``torch_threads`` (int)
+      bayes_policy_search (None where not installed); ``torch_threads`` (int); ``cpu``: model,
+      count and vector extensions (:func:`~bayes_policy_search.rows.cpu`; rows from before
+      it lack it)
     - ``started`` (UTC, ISO 8601), ``wall_s``: seconds to build and train the agent
     - ``history``: one record per real episode, in order, with the keys of ``agent.history``
       among ``episode`` (1-based), ``return``, ``steps``, ``eval/mean_return``,
@@ -184,6 +187,7 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
         "config_sha": config_sha(spec.agent, spec.env, spec.episodes, resolved),
         "spec": spec.to_dict(),
         "versions": versions(),
+        "cpu": cpu(),
         "torch_threads": torch.get_num_threads(),
         "started": started,
         "wall_s": wall,

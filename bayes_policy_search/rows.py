@@ -111,6 +111,33 @@ def config_sha(agent: str, env: str, episodes: int, config: Mapping[str, Any]) -
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
+def cpu() -> dict[str, Any]:
+    """The CPU a row was computed on: ``model`` (/proc/cpuinfo's model name, family and model
+    numbers, else ``platform.processor()``), ``count`` and the vector ``isa`` extensions
+    present. Rows of the same commit and config agree bit for bit on the same CPU kind, not
+    across kinds: vector widths change the round-off of the sums, and a policy search
+    amplifies it (docs/findings.md)."""
+    fields: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "cpu family", "model", "flags") and key not in fields:
+                    fields[key] = value.strip()
+    except OSError:
+        pass
+    model = fields.get("model name") or platform.processor() or platform.machine()
+    if "cpu family" in fields:
+        model += f" (family {fields['cpu family']}, model {fields.get('model', '?')})"
+    flags = set(fields.get("flags", "").split())
+    isa = sorted(f for f in flags if f in _ISA_FLAGS or f.startswith("avx512"))
+    return {"model": model, "count": os.cpu_count(), "isa": isa}
+
+
+_ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "amx_tile", "asimd", "sve")
+
+
 def versions() -> dict[str, str | None]:
     out: dict[str, str | None] = {"python": platform.python_version()}
     for key, dist in _VERSION_DISTS.items():

@@ -65,7 +65,9 @@ def main() -> int:
         judge_other_policy(agent, BayesPolicySearchAgent.load(args.policy_of), args)
         return 0
     c = agent.config
-    engine_h = agent.world.rollout_engine(agent.policy, agent.config.horizon, agent.device)
+    # the policy's belief input reads the fit it was chosen under (config.incumbent_own_fit)
+    inputs = agent.world.policy_models
+    engine_h = agent.world.rollout_engine(agent.policy, c.horizon, agent.device, inputs)
     print(
         f"{agent.task.env_id}, after {agent.num_episodes} episodes, H={c.horizon}, gamma={c.gamma}"
     )
@@ -86,7 +88,7 @@ def main() -> int:
         im_h = float(
             engine_h.evaluate(theta, s0, engine_h.draw_noise(args.particles, gen)).returns[0]
         )
-        engine_t = agent.world.rollout_engine(agent.policy, T, agent.device)
+        engine_t = agent.world.rollout_engine(agent.policy, T, agent.device, inputs)
         im_t = float(
             engine_t.evaluate(theta, s0, engine_t.draw_noise(args.particles, gen)).returns[0]
         )

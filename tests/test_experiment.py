@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
 import subprocess
@@ -193,6 +194,8 @@ def test_smoke_end_to_end_rows(smoke_results):
         assert row["commit"] == commit and isinstance(row["dirty"], bool)
         assert row["config"] == resolved and row["torch_threads"] == 1
         assert set(row["versions"]) >= {"torch", "numpy", "cma", "gymnasium"}
+        assert set(row["cpu"]) == {"model", "count", "isa"} and row["cpu"]["model"]
+        assert row["cpu"]["count"] == os.cpu_count() and isinstance(row["cpu"]["isa"], list)
         assert row["wall_s"] > 0
         assert [h["episode"] for h in row["history"]] == [1, 2]
         assert all("eval/mean_return" in h and "return" in h for h in row["history"])
