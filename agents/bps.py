@@ -28,7 +28,7 @@ import torch
 from agents import dashboard, persistence
 from bayes_policy_search import model_checks
 from bayes_policy_search.config import BPSConfig
-from bayes_policy_search.envs import check_env_spaces
+from bayes_policy_search.envs import check_env_spaces, with_action_repeat
 from bayes_policy_search.evaluation import Episode, evaluate, run_episode
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.optim.cmaes import CMAESTrainer
@@ -102,6 +102,7 @@ class BayesPolicySearchAgent:
         self.state_dim, self.action_dim = S, A
         check_task_functions(self.task, S, A)
         self.config = c = resolve_config(config, self.task)
+        self.env = with_action_repeat(self.env, c.action_repeat)
         self.seeds, self.device = Seeds(seed), as_device(device)
         check_memory(c, S)
         self.seed, self.callback = self.seeds.seed, callback
@@ -197,7 +198,7 @@ class BayesPolicySearchAgent:
             self.env,
             self,
             seed=seed,
-            max_steps=self.config.max_episode_steps,
+            max_steps=self.config.max_decisions,
             random_actions=self.action_rng,
             hold=self.config.random_action_hold,
         )
@@ -237,7 +238,7 @@ class BayesPolicySearchAgent:
         scalars["time/optimise_s"] = time.perf_counter() - t1
         t2 = time.perf_counter()
         seed = self.seeds.episode_seed(self.num_episodes)
-        ep = run_episode(self.env, self, seed=seed, max_steps=c.max_episode_steps)
+        ep = run_episode(self.env, self, seed=seed, max_steps=c.max_decisions)
         scalars["time/episode_s"] = time.perf_counter() - t2
         scalars.update(model_checks.one_step_error(self.world, ep))
         if self.figures:
@@ -260,13 +261,15 @@ class BayesPolicySearchAgent:
     def _add_episode(self, ep: Episode, scalars: dict[str, Any]) -> None:
         self.world.add_episode(ep)
         self.num_episodes += 1
-        env_steps = sum(len(r) for r in self.world.data["rew"])
+        before = self.history[-1]["rollout/env_steps"] if self.history else 0
+        env_steps = before + ep.env_steps
         info: dict[str, Any] = {
             "episode": self.num_episodes,
             "return": ep.total_return,
-            "steps": ep.steps,
+            "steps": ep.env_steps,
             "rollout/episode_return": ep.total_return,
-            "rollout/episode_steps": ep.steps,
+            "rollout/episode_steps": ep.env_steps,
+            "rollout/episode_decisions": ep.steps,
             "rollout/env_steps": env_steps,
             **scalars,
         }
@@ -274,12 +277,15 @@ class BayesPolicySearchAgent:
         if n > 0:
             t0 = time.perf_counter()
             if self.task.can_make_env and len(self._eval_envs) < n:
-                self._eval_envs += [self.task.make_env() for _ in range(n - len(self._eval_envs))]
+                self._eval_envs += [
+                    with_action_repeat(self.task.make_env(), self.config.action_repeat)
+                    for _ in range(n - len(self._eval_envs))
+                ]
             res = evaluate(
                 self,
                 self.env,
                 episodes=n,
-                max_steps=self.config.max_episode_steps,
+                max_steps=self.config.max_decisions,
                 envs=self._eval_envs or None,
             )
             info.update(

@@ -52,10 +52,16 @@ class BPSConfig:
     random_action_hold: int = 1
     """steps each uniformly random action of those episodes is held for (1: a fresh draw every
     step, the thesis); held actions push the system further from its reset states"""
+    action_repeat: int = 1
+    """env steps each action of the agent is held for, in real and evaluation episodes (1:
+    every step, the thesis). The models then learn the k-step transition and its summed
+    reward, an imagined step (``horizon``) is k env steps, and ``random_action_hold`` counts
+    held actions. Needs the learned reward: a known reward is a function of one env step"""
     max_episode_steps: int | None = None
-    """cap on the steps of a real episode (None: the env's own limit)"""
+    """cap on the env steps of a real episode (None: the env's own limit); a multiple of
+    ``action_repeat``"""
     horizon: int = 35
-    """H, imagined steps per rollout"""
+    """H, imagined steps per rollout (each ``action_repeat`` env steps)"""
     particles: int = 30
     """P, Monte Carlo particles per candidate"""
     gamma: float = 0.995
@@ -181,7 +187,8 @@ class BPSConfig:
     refit changes what a kept policy does (docs/findings.md). Not in the thesis"""
     incumbent_horizon: int | None = None
     """imagined steps of the incumbent check (None: ``horizon``). Longer than H, it judges the
-    two policies on more of the episode than the fitness sees (Pendulum: 200, its episode)"""
+    two policies on more of the episode than the fitness sees (Pendulum: 200, its episode);
+    steps of the agent, as ``horizon``"""
     restarts: int = 0
     """extra CMA-ES searches per epoch, each from fresh N(0, 1) weights (CMAESTrainer.
     random_start), besides the one warm-started from the previous policy; the searches'
@@ -216,7 +223,7 @@ class BPSConfig:
             "episodes": 1, "random_episodes": 1, "random_action_hold": 1, "horizon": 1,
             "particles": 1, "features": 1, "reward_features": 1, "fit_iterations": 0,
             "eval_episodes": 0, "eval_particles": 1, "restarts": 0, "max_episode_steps": 1,
-            "incumbent_horizon": 1, "belief_dim": 1, "feature_draws": 1,
+            "incumbent_horizon": 1, "belief_dim": 1, "feature_draws": 1, "action_repeat": 1,
         }  # fmt: skip
         for name, low in lows.items():
             value = getattr(self, name)
@@ -228,6 +235,11 @@ class BPSConfig:
                     f"{name} ({getattr(self, name)}) must be >= feature_draws "
                     f"({self.feature_draws}): every feature draw needs a particle"
                 )
+        if self.max_episode_steps is not None and self.max_episode_steps % self.action_repeat:
+            raise ValueError(
+                f"max_episode_steps ({self.max_episode_steps}) must be a multiple of "
+                f"action_repeat ({self.action_repeat}): each action is held that many env steps"
+            )
         if self.random_episodes > self.episodes:
             raise ValueError(
                 f"random_episodes ({self.random_episodes}) cannot exceed episodes ({self.episodes})"
@@ -264,6 +276,14 @@ class BPSConfig:
             raise ValueError(
                 f"hidden must be non-empty positive layer sizes, received {self.hidden}"
             )
+
+    @property
+    def max_decisions(self) -> int | None:
+        """The agent's actions per real episode at most (``max_episode_steps`` over
+        ``action_repeat``; None: the env's own limit)."""
+        if self.max_episode_steps is None:
+            return None
+        return self.max_episode_steps // self.action_repeat
 
     def replace(self, **changes: Any) -> BPSConfig:
         """A copy with ``changes``; nested configs (cmaes, reward_prior) take dicts of their

@@ -34,6 +34,7 @@ import torch
 
 from bayes_policy_search import model_checks
 from bayes_policy_search.config import BPSConfig
+from bayes_policy_search.envs import with_action_repeat
 from bayes_policy_search.evaluation import Episode, run_episode
 from bayes_policy_search.seeding import Seeds
 from bayes_policy_search.tasks import get_task, resolve_config
@@ -249,7 +250,7 @@ def regression_study(
     if reward_features is not None:
         overrides["reward_features"] = reward_features
     config: BPSConfig = resolve_config(task.config(**overrides), task)
-    env = task.make_env()
+    env = with_action_repeat(task.make_env(), config.action_repeat)
     try:
         S = int(env.observation_space.shape[0])
         A = int(env.action_space.shape[0])
@@ -261,7 +262,7 @@ def regression_study(
             heldout_seed = seeds.episode_seed(train_episodes)
         t0 = time.perf_counter()
         action_rng = seeds.numpy("random_actions")
-        steps = config.max_episode_steps
+        steps = config.max_decisions
         hold = config.random_action_hold  # the random episodes are drawn as the agent's are
         train = [
             run_episode(

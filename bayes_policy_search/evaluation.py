@@ -33,6 +33,13 @@ class Episode:
     rewards: np.ndarray  # (T,)
     next_observations: np.ndarray  # (T, S)
     terminated: bool
+    env_steps: int | None = None
+    """steps of the env itself: more than ``steps`` under an action repeat
+    (``info["env_steps"]`` of each step; None: the same as ``steps``)"""
+
+    def __post_init__(self) -> None:
+        if self.env_steps is None:
+            self.env_steps = self.steps
 
 
 def _check_finite(what: str, value: np.ndarray, step: int) -> None:
@@ -68,7 +75,7 @@ def run_episode(
     low, high = env.action_space.low, env.action_space.high
     O, A, R, O2 = [], [], [], []
     terminated = False
-    t = 0
+    t = env_steps = 0
     while max_steps is None or t < max_steps:
         if random_actions is not None:
             if t % hold == 0:
@@ -77,10 +84,11 @@ def run_episode(
             action, state = agent.predict(obs, state, episode_start=start, deterministic=True)
             start = False
         action = np.asarray(action, dtype=env.action_space.dtype).reshape(env.action_space.shape)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
+        next_obs, reward, terminated, truncated, info = env.step(action)
         next_obs = np.asarray(next_obs, dtype=np.float64)
         reward = float(reward)
         t += 1
+        env_steps += int(info.get("env_steps", 1))
         _check_finite("observation", next_obs, t)
         _check_finite("reward", np.asarray(reward), t)
         O.append(obs)
@@ -99,6 +107,7 @@ def run_episode(
         np.asarray(R, dtype=np.float64),
         np.asarray(O2).reshape(t, S),
         bool(terminated),
+        env_steps,
     )
 
 
@@ -141,6 +150,7 @@ def run_episodes_lockstep(
     running = np.ones(n, dtype=bool)
     terminated = np.zeros(n, dtype=bool)
     traj: list[list[tuple]] = [[] for _ in range(n)]
+    env_steps = np.zeros(n, dtype=np.int64)
     t = 0
     while running.any() and (max_steps is None or t < max_steps):
         actions, state = agent.predict(obs_b, state, episode_start=starts, deterministic=True)
@@ -149,7 +159,8 @@ def run_episodes_lockstep(
         next_b, rew_b = obs_b.copy(), np.zeros(n)
         t += 1
         for i in np.flatnonzero(running):
-            nxt, r, term, trunc, _ = envs[i].step(actions[i])
+            nxt, r, term, trunc, info = envs[i].step(actions[i])
+            env_steps[i] += int(info.get("env_steps", 1))
             nxt = np.asarray(nxt, dtype=np.float64)
             _check_finite("observation", nxt, t)
             _check_finite("reward", np.asarray(r), t)
@@ -172,6 +183,7 @@ def run_episodes_lockstep(
                 np.asarray(R, dtype=np.float64),
                 np.asarray(O2).reshape(T, S),
                 bool(terminated[i]),
+                int(env_steps[i]),
             )
         )
     return out

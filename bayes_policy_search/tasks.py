@@ -393,6 +393,12 @@ def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
         raise ValueError(
             "reward_fn was given but config.reward='learned': drop reward_fn or set reward='known'"
         )
+    if reward == "known" and config.action_repeat > 1:
+        raise ValueError(
+            f"config.action_repeat={config.action_repeat} needs the learned reward: a known "
+            f"reward_fn scores one env step, not {config.action_repeat} held ones; use "
+            f"reward='learned' or action_repeat=1"
+        )
     if reward == "known" and task.reward_fn is None:
         raise ValueError(
             f"config.reward='known' but no reward function is known for {task.env_id!r}: "

@@ -80,7 +80,7 @@ def main() -> int:
     rows = []
     for i in range(args.episodes):
         seed = EVAL_SEED_OFFSET + i
-        ep = run_episode(agent.env, agent, seed=seed, max_steps=c.max_episode_steps)
+        ep = run_episode(agent.env, agent, seed=seed, max_steps=c.max_decisions)
         T = ep.steps
         disc = c.gamma ** np.arange(T)
         s0 = torch.as_tensor(ep.observations[:1]).expand(args.particles, -1)
@@ -163,7 +163,7 @@ def judge_other_policy(
     rows = []
     for i in range(args.episodes):
         seed = EVAL_SEED_OFFSET + i
-        ep = run_episode(other.env, other, seed=seed, max_steps=other.config.max_episode_steps)
+        ep = run_episode(other.env, other, seed=seed, max_steps=other.config.max_decisions)
         engine = agent.world.rollout_engine(other.policy, ep.steps, agent.device)
         s0 = torch.as_tensor(ep.observations[:1]).expand(args.particles, -1)
         noise = engine.draw_noise(args.particles, gen)

@@ -1,4 +1,4 @@
-"""Reward shaping wrapper."""
+"""Env wrappers: reward shaping, action repeat, a finiteness check."""
 
 from __future__ import annotations
 
@@ -53,6 +53,45 @@ class ShapedRewardWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorAr
             )
         self._last_obs = s_next
         return obs, float(shaped), terminated, truncated, {**info, "original_reward": reward}
+
+
+class ActionRepeat(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
+    """Hold each action for ``k`` env steps: one ``step`` runs up to ``k`` steps of the env,
+    stops early where it terminates or truncates, and returns the last observation and the sum
+    of the rewards (of ``info["original_reward"]`` too, where a shaping wrapper set it).
+    ``info["env_steps"]`` is how many env steps the call ran (``evaluation.run_episode`` adds
+    them up), so an episode's return and length are the env's own.
+
+    Not in the thesis (``BPSConfig.action_repeat``): the models then learn the k-step
+    transition and its summed reward, and an imagined step is k env steps.
+    """
+
+    def __init__(self, env: gymnasium.Env, k: int) -> None:
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"ActionRepeat: k must be an integer >= 1, received {k!r}")
+        gymnasium.utils.RecordConstructorArgs.__init__(self, k=k)
+        gymnasium.Wrapper.__init__(self, env)
+        self.k = k
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        total, original, n = 0.0, 0.0, 0
+        terminated = truncated = False
+        info: dict[str, Any] = {}
+        obs = None
+        while n < self.k and not (terminated or truncated):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            original += float(info.get("original_reward", reward))
+            n += 1
+        info = {**info, "env_steps": n}
+        if "original_reward" in info:
+            info["original_reward"] = original
+        return obs, total, terminated, truncated, info
+
+
+def with_action_repeat(env: gymnasium.Env, k: int) -> gymnasium.Env:
+    """``env`` with each action held for ``k`` steps (``env`` itself for k = 1)."""
+    return env if k == 1 else ActionRepeat(env, k)
 
 
 class FiniteCheckWrapper(gymnasium.Wrapper):

@@ -1,0 +1,156 @@
+"""Action repeat (BPSConfig.action_repeat): the wrapper against stepping the env by hand, the
+agent's episodes and evaluations against a hand-written loop, and the config's errors."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+from agents import BayesPolicySearchAgent
+from bayes_policy_search import BPSConfig, thesis_config
+from bayes_policy_search.envs import ActionRepeat, ShapedRewardWrapper, with_action_repeat
+from bayes_policy_search.evaluation import run_episode, run_episodes_lockstep
+from bayes_policy_search.optim.cmaes import CMAESConfig
+from bayes_policy_search.tasks import get_task, resolve_config
+
+
+class Countdown(gymnasium.Env):
+    """Terminates at step ``n``; the reward of step t is t, the observation [t, a]."""
+
+    observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+    action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, n: int = 5) -> None:
+        self.n, self.t = n, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(2), {}
+
+    def step(self, action):
+        self.t += 1
+        obs = np.array([self.t, float(np.asarray(action).reshape(-1)[0])])
+        return obs, float(self.t), self.t >= self.n, False, {}
+
+
+def _by_hand(env: gymnasium.Env, actions: np.ndarray, k: int, seed: int):
+    """The slow, obvious version: step the env k times per action, summing the rewards."""
+    env.reset(seed=seed)
+    out = []
+    for a in actions:
+        total, n, done = 0.0, 0, False
+        for _ in range(k):
+            obs, r, term, trunc, _ = env.step(a)
+            total, n = total + float(r), n + 1
+            if term or trunc:
+                done = True
+                break
+        out.append((np.asarray(obs, dtype=np.float64), total, n, done))
+        if done:
+            break
+    return out
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_wrapper_equals_stepping_the_env_by_hand(k):
+    actions = np.random.RandomState(0).uniform(-2, 2, size=(12, 1)).astype(np.float32)
+    expected = _by_hand(gymnasium.make("Pendulum-v1"), actions, k, seed=4)
+    env = ActionRepeat(gymnasium.make("Pendulum-v1"), k)
+    env.reset(seed=4)
+    for a, (obs, total, n, _) in zip(actions, expected):
+        got, r, term, trunc, info = env.step(a)
+        assert np.array_equal(got, obs) and r == total and info["env_steps"] == n
+        assert not term and not trunc
+
+
+def test_wrapper_stops_where_the_env_terminates_and_sums_the_original_reward():
+    env = ActionRepeat(Countdown(5), 2)
+    env.reset(seed=0)
+    steps = [env.step(np.array([0.5], np.float32)) for _ in range(3)]
+    assert [s[1] for s in steps] == [1 + 2, 3 + 4, 5]  # the last call runs 1 step, not 2
+    assert [s[4]["env_steps"] for s in steps] == [2, 2, 1]
+    assert [s[2] for s in steps] == [False, False, True]
+    shaped = ActionRepeat(ShapedRewardWrapper(Countdown(5), lambda s, a, s2: -s2[0]), 2)
+    shaped.reset(seed=0)
+    _, r, _, _, info = shaped.step(np.array([0.0], np.float32))
+    assert r == -(1 + 2) and info["original_reward"] == 1 + 2
+
+
+def test_with_action_repeat_leaves_k_1_unwrapped_and_refuses_bad_k():
+    env = gymnasium.make("Pendulum-v1")
+    assert with_action_repeat(env, 1) is env
+    for k in (0, 1.5, True):
+        with pytest.raises(ValueError, match="k must be an integer >= 1"):
+            ActionRepeat(env, k)
+
+
+def test_run_episode_counts_env_steps_alone_and_in_lockstep():
+    rng = np.random.RandomState(0)
+    ep = run_episode(ActionRepeat(Countdown(7), 3), None, seed=0, random_actions=rng)
+    assert (ep.steps, ep.env_steps, ep.total_return) == (3, 7, float(sum(range(1, 8))))
+    plain = run_episode(Countdown(7), None, seed=0, random_actions=rng)
+    assert plain.steps == plain.env_steps == 7
+
+    class Zero:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros((len(obs), 1), np.float32), state
+
+    eps = run_episodes_lockstep(
+        [ActionRepeat(Countdown(n), 2) for n in (3, 6)], Zero(), seeds=[0, 1]
+    )
+    assert [(e.steps, e.env_steps) for e in eps] == [(2, 3), (3, 6)]
+
+
+def tiny(**kw) -> BPSConfig:
+    base = dict(
+        episodes=2, horizon=5, particles=3, features=8, reward_features=8, fit_iterations=5,
+        max_episode_steps=40, eval_episodes=2, eval_particles=4, action_repeat=2,
+        cmaes=CMAESConfig(popsize=4, generations=2),
+    )  # fmt: skip
+    base.update(kw)
+    return thesis_config("Pendulum-v1", **base)
+
+
+def test_agent_holds_each_action_in_real_and_evaluation_episodes():
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(), seed=2).learn()
+    obs, act, nxt = (agent.world.data[k] for k in ("obs", "act", "next"))
+    # the models see one transition per held action: 20 per 40-step episode
+    assert [len(o) for o in obs] == [20, 20]
+    assert [h["steps"] for h in agent.history] == [40, 40]
+    assert [h["rollout/episode_decisions"] for h in agent.history] == [20, 20]
+    assert agent.history[-1]["rollout/env_steps"] == 80
+    # each transition is two env steps of the raw env from its start state
+    env = gymnasium.make("Pendulum-v1")
+    env.reset(seed=agent.seeds.episode_seed(1))
+    for t in range(3):
+        for _ in range(2):
+            o, *_ = env.step(act[1][t].astype(np.float32))
+        assert np.allclose(nxt[1][t], o, atol=1e-6) and np.allclose(obs[1][t + 1], o)
+    # the evaluation equals a hand-written loop on the raw env, a decision every 2 steps
+    returns = []
+    for i in range(2):
+        env = gymnasium.make("Pendulum-v1")
+        o, _ = env.reset(seed=10_000 + i)
+        state, total = None, 0.0
+        for t in range(40):
+            if t % 2 == 0:
+                a, state = agent.predict(o, state, episode_start=t == 0)
+            o, r, *_ = env.step(a)
+            total += float(r)
+        returns.append(total)
+    assert agent.history[-1]["eval/mean_return"] == pytest.approx(np.mean(returns), rel=1e-9)
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="action_repeat must be an integer >= 1"):
+        tiny(action_repeat=0)
+    with pytest.raises(ValueError, match="must be a multiple of action_repeat"):
+        tiny(max_episode_steps=41)
+    with pytest.raises(ValueError, match="needs the learned reward"):
+        resolve_config(tiny(reward="known"), get_task("Pendulum-v1"))
+    with pytest.raises(ValueError, match="needs the learned reward"):
+        BayesPolicySearchAgent(
+            "Pendulum-v1", tiny(reward="auto"), reward_fn=lambda s, a, s2: a[..., 0]
+        )
