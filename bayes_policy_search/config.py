@@ -252,6 +252,18 @@ class BPSConfig:
             raise ValueError(
                 f"incumbent_margin must be >= 0 (standard errors), received {self.incumbent_margin}"
             )
+        if not self.keep_incumbent and (self.incumbent_margin > 0 or self.incumbent_own_fit):
+            name = "incumbent_margin" if self.incumbent_margin > 0 else "incumbent_own_fit"
+            raise ValueError(
+                f"{name} applies to the incumbent check, which keep_incumbent=False turns off: "
+                f"drop {name} or set keep_incumbent=True"
+            )
+        if self.incumbent_own_fit and not self.belief_input:
+            raise ValueError(
+                "incumbent_own_fit keeps a kept policy's belief input on its own fit, and "
+                "belief_input=False gives the policy none: drop incumbent_own_fit or set "
+                "belief_input=True"
+            )
         if self.reward_prior_check is not None and self.reward_prior_check <= 0:
             raise ValueError(
                 f"reward_prior_check must be > 0 (predictive standard deviations) or None, "

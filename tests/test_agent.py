@@ -121,6 +121,19 @@ def test_bad_config_values(field, value):
         thesis_config("Pendulum-v1", **{field: value})
 
 
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        (dict(keep_incumbent=False, incumbent_margin=2.0), "incumbent_margin applies to"),
+        (dict(keep_incumbent=False, incumbent_own_fit=True), "incumbent_own_fit applies to"),
+        (dict(belief_input=False, incumbent_own_fit=True), "belief_input=False gives"),
+    ],
+)
+def test_incumbent_options_without_what_they_act_on_are_refused(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        thesis_config("Pendulum-v1", **overrides)
+
+
 def test_bad_popsize():
     with pytest.raises(ValueError, match="popsize"):
         CMAESConfig(popsize=0)

@@ -116,14 +116,11 @@ def test_the_policy_models_are_kept_copies_not_the_refitted_ones():
     assert not torch.equal(w.policy_models[0].posterior.chol, w.dynamics.posterior.chol)
 
 
-def test_off_or_without_belief_input_there_are_no_policy_models():
-    for cfg in (
-        _always_keep(False, episodes=3),
-        _always_keep(True, episodes=3, belief_input=False),
-    ):
-        agent = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=3)
-        agent.learn()
-        assert agent.world.policy_models is None
+def test_off_there_are_no_policy_models():
+    # (on with the belief input off is a config error: test_agent.py)
+    agent = BayesPolicySearchAgent("Pendulum-v1", _always_keep(False, episodes=3), seed=3)
+    agent.learn()
+    assert agent.world.policy_models is None
 
 
 def test_resume_with_own_fit_continues_bit_for_bit(tmp_path):
