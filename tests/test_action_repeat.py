@@ -154,3 +154,14 @@ def test_config_errors():
         BayesPolicySearchAgent(
             "Pendulum-v1", tiny(reward="auto"), reward_fn=lambda s, a, s2: a[..., 0]
         )
+
+
+def test_a_loaded_agent_holds_its_actions_too(tmp_path):
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=1).learn()
+    agent.save(tmp_path / "agent.pt")
+    loaded = BayesPolicySearchAgent.load(tmp_path / "agent.pt")
+    assert loaded.config.action_repeat == 2 and isinstance(loaded.env, ActionRepeat)
+    a = run_episode(agent.env, agent, seed=5, max_steps=10)
+    b = run_episode(loaded.env, loaded, seed=5, max_steps=10)
+    assert (a.steps, a.env_steps) == (b.steps, b.env_steps) == (10, 20)
+    assert a.total_return == b.total_return
