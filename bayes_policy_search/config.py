@@ -56,7 +56,10 @@ class BPSConfig:
     """env steps each action of the agent is held for, in real and evaluation episodes (1:
     every step, the thesis). The models then learn the k-step transition and its summed
     reward, an imagined step (``horizon``) is k env steps, and ``random_action_hold`` counts
-    held actions. Needs the learned reward: a known reward is a function of one env step"""
+    held actions. Needs the learned reward: a known reward is a function of one env step.
+    Approximations, not corrected: an episode that terminates inside a held action ends with a
+    shorter transition, which the dynamics fit takes as a k-step one; imagined termination and
+    the rail boundary are checked once per held action, not at each env step"""
     max_episode_steps: int | None = None
     """cap on the env steps of a real episode (None: the env's own limit); a multiple of
     ``action_repeat``"""
