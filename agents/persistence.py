@@ -269,7 +269,8 @@ def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
     check_spaces(path, state["spaces"], (agent.state_dim, agent.action_dim))
     check_config_hash(path, state["config"], state["config_hash"])
     check_episodes(path, agent.num_episodes, agent.world.num_episodes)
-    env_steps = sum(len(r) for r in agent.world.data["rew"])
+    # the env's own steps (an action repeat makes them more than the stored transitions)
+    env_steps = int(sum(int(n.sum()) for n in agent.world.step_env_steps))
     reopen_logger(agent, env_steps, agent.generations)
     return agent
 

@@ -57,9 +57,10 @@ class BPSConfig:
     every step, the thesis). The models then learn the k-step transition and its summed
     reward, an imagined step (``horizon``) is k env steps, and ``random_action_hold`` counts
     held actions. Needs the learned reward: a known reward is a function of one env step.
-    Approximations, not corrected: an episode that terminates inside a held action ends with a
-    shorter transition, which the dynamics fit takes as a k-step one; imagined termination and
-    the rail boundary are checked once per held action, not at each env step"""
+    An episode that ends inside a held action ends with a shorter transition: the dynamics
+    fit and the step reward model leave it out (``WorldModel.full_steps``). Approximation, not
+    corrected: imagined termination and the rail boundary are checked once per held action,
+    not at each env step"""
     max_episode_steps: int | None = None
     """cap on the env steps of a real episode (None: the env's own limit); a multiple of
     ``action_repeat``"""

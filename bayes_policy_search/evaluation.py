@@ -36,6 +36,10 @@ class Episode:
     env_steps: int | None = None
     """steps of the env itself: more than ``steps`` under an action repeat
     (``info["env_steps"]`` of each step; None: the same as ``steps``)"""
+    step_env_steps: np.ndarray | None = None
+    """``(T,)`` the env steps of each transition (``info["env_steps"]``); under an action
+    repeat of k the last one is shorter where the env ended inside a held action. None:
+    unknown (the world model takes every transition as a full one)"""
 
     def __post_init__(self) -> None:
         if self.env_steps is None:
@@ -73,9 +77,9 @@ def run_episode(
     _check_finite("observation", obs, 0)
     state, start = None, True
     low, high = env.action_space.low, env.action_space.high
-    O, A, R, O2 = [], [], [], []
+    O, A, R, O2, E = [], [], [], [], []
     terminated = False
-    t = env_steps = 0
+    t = 0
     while max_steps is None or t < max_steps:
         if random_actions is not None:
             if t % hold == 0:
@@ -88,7 +92,7 @@ def run_episode(
         next_obs = np.asarray(next_obs, dtype=np.float64)
         reward = float(reward)
         t += 1
-        env_steps += int(info.get("env_steps", 1))
+        E.append(int(info.get("env_steps", 1)))
         _check_finite("observation", next_obs, t)
         _check_finite("reward", np.asarray(reward), t)
         O.append(obs)
@@ -107,7 +111,8 @@ def run_episode(
         np.asarray(R, dtype=np.float64),
         np.asarray(O2).reshape(t, S),
         bool(terminated),
-        env_steps,
+        int(np.sum(E, dtype=np.int64)),
+        np.asarray(E, dtype=np.int64),
     )
 
 
@@ -150,7 +155,6 @@ def run_episodes_lockstep(
     running = np.ones(n, dtype=bool)
     terminated = np.zeros(n, dtype=bool)
     traj: list[list[tuple]] = [[] for _ in range(n)]
-    env_steps = np.zeros(n, dtype=np.int64)
     t = 0
     while running.any() and (max_steps is None or t < max_steps):
         actions, state = agent.predict(obs_b, state, episode_start=starts, deterministic=True)
@@ -160,11 +164,11 @@ def run_episodes_lockstep(
         t += 1
         for i in np.flatnonzero(running):
             nxt, r, term, trunc, info = envs[i].step(actions[i])
-            env_steps[i] += int(info.get("env_steps", 1))
             nxt = np.asarray(nxt, dtype=np.float64)
             _check_finite("observation", nxt, t)
             _check_finite("reward", np.asarray(r), t)
-            traj[i].append((obs_b[i], np.asarray(actions[i], dtype=np.float64), float(r), nxt))
+            a_i = np.asarray(actions[i], dtype=np.float64)
+            traj[i].append((obs_b[i], a_i, float(r), nxt, int(info.get("env_steps", 1))))
             next_b[i], rew_b[i] = nxt, float(r)
             if term or trunc:
                 running[i], terminated[i] = False, bool(term)
@@ -173,7 +177,7 @@ def run_episodes_lockstep(
     out = []
     for i in range(n):
         T = len(traj[i])
-        O, A, R, O2 = zip(*traj[i]) if T else ((), (), (), ())
+        O, A, R, O2, E = zip(*traj[i]) if T else ((), (), (), (), ())
         out.append(
             Episode(
                 float(np.sum(R)),
@@ -183,7 +187,8 @@ def run_episodes_lockstep(
                 np.asarray(R, dtype=np.float64),
                 np.asarray(O2).reshape(T, S),
                 bool(terminated[i]),
-                int(env_steps[i]),
+                int(np.sum(E, dtype=np.int64)),
+                np.asarray(E, dtype=np.int64),
             )
         )
     return out

@@ -110,6 +110,8 @@ class WorldModel:
         self.policy_models: list[BLRRegressor] | None = None
         self.policy_prior_rejected = False  # whether that fit's reward prior was rejected
         self.data: dict[str, list[np.ndarray]] = {k: [] for k in _DATA_KEYS}
+        # env steps of each stored transition (Episode.step_env_steps), for full_steps
+        self.step_env_steps: list[np.ndarray] = []
         self.fitted = False
         self.fit_episodes = 0  # episodes the current fit has seen
         # held-out recalibration scales per model and output group (config.
@@ -182,13 +184,17 @@ class WorldModel:
             _DATA_KEYS, (ep.observations, ep.actions, ep.rewards, ep.next_observations)
         ):
             self.data[key].append(np.asarray(arr, dtype=np.float64))
+        k = self.config.action_repeat
+        steps = ep.step_env_steps if ep.step_env_steps is not None else np.full(ep.steps, k)
+        self.step_env_steps.append(np.asarray(steps, dtype=np.int64).reshape(ep.steps))
 
     def _recalibrate(self) -> None:
         """Held-out variance scales of the fitted models on the episodes they have not seen
         (models/calibration.py), before they are refitted."""
         k_max = self.config.variance_recalibration
+        full = self.full_steps()[sum(len(r) for r in self.data["rew"][: self.fit_episodes]) :]
         obs, act, rew, nxt = (
-            torch.as_tensor(np.concatenate(self.data[k][self.fit_episodes :], 0))
+            torch.as_tensor(np.concatenate(self.data[k][self.fit_episodes :], 0))[full]
             for k in _DATA_KEYS
         )
         x = torch.cat([obs, act], -1)
@@ -228,6 +234,18 @@ class WorldModel:
         cat = {k: torch.as_tensor(np.concatenate(v, 0)) for k, v in self.data.items()}
         return cat["obs"], cat["act"], cat["rew"], cat["next"]
 
+    def full_steps(self) -> Tensor:
+        """``(N,)`` bool over :meth:`dataset`: the transitions that ran the whole
+        ``config.action_repeat`` env steps. Under an action repeat of k an episode that ends
+        inside a held action ends with a shorter transition, which the models of k-step
+        transitions would take for a k-step one: it is left out of the dynamics fit and the
+        step reward model (a terminal bonus still sees its reward). All true for k = 1."""
+        k = self.config.action_repeat
+        n = sum(len(r) for r in self.data["rew"])
+        if len(self.step_env_steps) != self.num_episodes:  # data stored by hand: all full
+            return torch.ones(n, dtype=torch.bool)
+        return torch.as_tensor(np.concatenate([np.zeros(0, np.int64), *self.step_env_steps]) == k)
+
     def smooth_steps(self, obs: Tensor, act: Tensor, nxt: Tensor) -> Tensor:
         """``(N,)`` bool: the transitions the dynamics model is fitted on. With
         ``config.imagined_boundary``, those that reach the task's boundary (a cart at its
@@ -256,8 +274,9 @@ class WorldModel:
                 self._recalibrate()
         obs, act, rew, nxt = self.dataset()
         x = torch.cat([obs, act], -1)
-        smooth = self.smooth_steps(obs, act, nxt)
-        fit = self.dynamics.fit(x[smooth], nxt[smooth], iterations=c.fit_iterations)
+        smooth, full = self.smooth_steps(obs, act, nxt), self.full_steps()
+        fitted = smooth & full if bool((smooth & full).any()) else smooth  # never an empty fit
+        fit = self.dynamics.fit(x[fitted], nxt[fitted], iterations=c.fit_iterations)
         out = {"model/dynamics_fit_nll": fit.nll_per_point}
         reward_data = None
         if c.imagined_boundary:
@@ -268,7 +287,11 @@ class WorldModel:
             if c.terminal_reward_scale is not None:  # the step model sees non-terminal steps
                 ends = torch.as_tensor(self.terminal_fn(obs, act, nxt)).bool().reshape(-1)
                 xr_end, rew_end = xr[ends], rew[ends]
-                xr, y, rew = xr[~ends], y[~ends], rew[~ends]
+                full = full & ~ends
+            else:
+                full = full if bool(full.any()) else torch.ones_like(full)
+            if not bool(full.all()):
+                xr, y, rew = xr[full], y[full], rew[full]
             hand_set = c.reward_prior is not None and not self.prior_rejected
             fit = self.reward_model.fit(
                 xr, y, fit_hyperparameters=not hand_set, iterations=c.fit_iterations
@@ -293,7 +316,7 @@ class WorldModel:
                 out["model/terminal_bonus_mean"] = self.terminal_bonus[0]
                 out["model/terminal_bonus_sd"] = math.sqrt(self.terminal_bonus[1])
                 out["model/terminal_steps"] = float(ends.sum())
-        self._fit_draws(x[smooth], nxt[smooth], reward_data)
+        self._fit_draws(x[fitted], nxt[fitted], reward_data)
         if c.variance_recalibration is not None:
             self._temper(out)
         self.fitted, self.fit_episodes = True, self.num_episodes
@@ -478,6 +501,7 @@ class WorldModel:
             "prior_rejected": self.prior_rejected,
             "embedding": None if self.embedding is None else self.embedding.state_dict(),
             "data": {k: [torch.as_tensor(a) for a in v] for k, v in self.data.items()},
+            "step_env_steps": [torch.as_tensor(a) for a in self.step_env_steps],
             "fitted": self.fitted,
             "terminal_bonus": self.terminal_bonus,
             "variance_scale": dict(self.variance_scale),
@@ -501,6 +525,10 @@ class WorldModel:
         if self.embedding is not None:
             self.embedding.load_state_dict(state["embedding"])
         self.data = {k: [t.numpy() for t in state["data"][k]] for k in _DATA_KEYS}
+        # checkpoints from before it: every transition taken as a full one, as they were
+        k = self.config.action_repeat
+        stored = state.get("step_env_steps") or [np.full(len(r), k) for r in self.data["rew"]]
+        self.step_env_steps = [np.asarray(t, dtype=np.int64) for t in stored]
         self.fitted = bool(state["fitted"])
         # checkpoints from before the recalibration: scales of one, nothing held out
         if "variance_scale" in state:

@@ -6,11 +6,12 @@ from __future__ import annotations
 import gymnasium
 import numpy as np
 import pytest
+import torch
 
 from agents import BayesPolicySearchAgent
 from bayes_policy_search import BPSConfig, thesis_config
 from bayes_policy_search.envs import ActionRepeat, ShapedRewardWrapper, with_action_repeat
-from bayes_policy_search.evaluation import run_episode, run_episodes_lockstep
+from bayes_policy_search.evaluation import Episode, run_episode, run_episodes_lockstep
 from bayes_policy_search.optim.cmaes import CMAESConfig
 from bayes_policy_search.tasks import get_task, resolve_config
 
@@ -90,6 +91,7 @@ def test_run_episode_counts_env_steps_alone_and_in_lockstep():
     rng = np.random.RandomState(0)
     ep = run_episode(ActionRepeat(Countdown(7), 3), None, seed=0, random_actions=rng)
     assert (ep.steps, ep.env_steps, ep.total_return) == (3, 7, float(sum(range(1, 8))))
+    assert ep.step_env_steps.tolist() == [3, 3, 1]  # the env ended inside the last hold
     plain = run_episode(Countdown(7), None, seed=0, random_actions=rng)
     assert plain.steps == plain.env_steps == 7
 
@@ -101,6 +103,7 @@ def test_run_episode_counts_env_steps_alone_and_in_lockstep():
         [ActionRepeat(Countdown(n), 2) for n in (3, 6)], Zero(), seeds=[0, 1]
     )
     assert [(e.steps, e.env_steps) for e in eps] == [(2, 3), (3, 6)]
+    assert [e.step_env_steps.tolist() for e in eps] == [[2, 1], [2, 2, 2]]
 
 
 def tiny(**kw) -> BPSConfig:
@@ -165,3 +168,62 @@ def test_a_loaded_agent_holds_its_actions_too(tmp_path):
     b = run_episode(loaded.env, loaded, seed=5, max_steps=10)
     assert (a.steps, a.env_steps) == (b.steps, b.env_steps) == (10, 20)
     assert a.total_return == b.total_return
+
+
+def _world_after(episode_steps):
+    """A k = 2 Pendulum agent's world after its two episodes and one more made-up episode of
+    three transitions whose env steps are ``episode_steps``; refitted."""
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=3).learn()
+    g = np.random.RandomState(0)
+    obs, act = g.uniform(-1, 1, (3, 3)), g.uniform(-2, 2, (3, 1))
+    nxt, rew = obs + 0.3, np.array([-1.0, -2.0, -9.0])
+    steps = None if episode_steps is None else np.array(episode_steps)
+    agent.world.add_episode(Episode(float(rew.sum()), 3, obs, act, rew, nxt, True, None, steps))
+    agent.world.fit()
+    return agent.world
+
+
+def test_a_short_last_transition_is_left_out_of_the_fits():
+    """A transition of fewer env steps than the repeat (the env ended inside a held action)
+    is fitted as if it were not there: the same posteriors as a world that never saw it."""
+    short, full, unknown = _world_after([2, 2, 1]), _world_after([2, 2, 2]), _world_after(None)
+    # without it: the same world, with the made-up episode cut before its last transition
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=3).learn()
+    g = np.random.RandomState(0)
+    obs, act = g.uniform(-1, 1, (3, 3)), g.uniform(-2, 2, (3, 1))
+    nxt, rew = obs + 0.3, np.array([-1.0, -2.0, -9.0])
+    agent.world.add_episode(Episode(-3.0, 2, obs[:2], act[:2], rew[:2], nxt[:2], False))
+    agent.world.fit()
+    without = agent.world
+    x = torch.as_tensor(np.concatenate([obs, act], -1))
+
+    def predictions(world):
+        xr = world.reward_input(x, torch.as_tensor(nxt))
+        return (*world.dynamics.predict(x), *world.reward_model.predict(xr))
+
+    for a, b in zip(predictions(short), predictions(without)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert short.full_steps().tolist()[-3:] == [True, True, False]
+    # the full one (and one of unknown length, taken as full) is fitted: other posteriors
+    assert not torch.equal(predictions(full)[2], predictions(without)[2])
+    for a, b in zip(predictions(full), predictions(unknown)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_a_loaded_agent_logs_on_from_its_env_steps(tmp_path):
+    """The reopened logger drops the events past the checkpoint on the env-steps axis: past
+    its env steps (80), not its stored transitions (40)."""
+    from tensorboard.backend.event_processing import event_accumulator as ea
+
+    config = tiny(eval_episodes=0, episodes=3)
+    agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=1, tensorboard_log=tmp_path / "tb")
+    agent.learn(2)
+    agent.save(tmp_path / "agent.pt")
+    agent.logger.close()
+    loaded = BayesPolicySearchAgent.load(tmp_path / "agent.pt", tensorboard_log=tmp_path / "tb")
+    loaded.learn()
+    loaded.logger.close()
+    acc = ea.EventAccumulator(str(tmp_path / "tb" / "env_steps"))
+    acc.Reload()
+    steps = [e.step for e in acc.Scalars("rollout/episode_return_by_env_steps")]
+    assert steps == [40, 80, 120]
