@@ -98,6 +98,8 @@ class BayesPolicySearchAgent:
             "start_state_fn": start_state_fn,
         }
         self.task, self.env = resolve_task(env, user)
+        # what a checkpoint cannot hold, asked for again on load (persistence.made_from)
+        self.made_from = persistence.made_from(env, user, policy)
         S, A = check_env_spaces(self.env)
         self.state_dim, self.action_dim = S, A
         check_task_functions(self.task, S, A)
@@ -321,7 +323,9 @@ class BayesPolicySearchAgent:
         cls, path: str | os.PathLike, env: Any = None, **kwargs: Any
     ) -> BayesPolicySearchAgent:
         """Rebuild an agent saved by :meth:`save` (no code in the file can run). ``env``
-        defaults to a new env of the saved id; a user's functions must be passed again."""
+        defaults to a new env of the saved id. What a checkpoint cannot hold (the user's env
+        object, functions and policy module) must be passed again: a one-line error names
+        what is missing."""
         return persistence.load_agent(cls, Path(path), env, **kwargs)
 
     @classmethod

@@ -26,6 +26,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import gymnasium
 import numpy as np
 import torch
 
@@ -148,6 +149,54 @@ def common_fields(agent: Any, env_id: str, spaces: tuple[int, int]) -> dict[str,
     }
 
 
+def made_from(env: Any, user: dict[str, Any], policy: Any) -> dict[str, Any]:
+    """What a BPS agent was built from that a checkpoint cannot hold (code and env objects),
+    so that loading it asks for them again rather than quietly using the task's own:
+    ``env`` (a description of an env object or Task that ``gymnasium.make(id)`` would not
+    rebuild; None for an id or a plain ``gymnasium.make(id)``), ``functions`` (the names of
+    the user's functions given) and ``policy`` (the class of a policy module given)."""
+    from bayes_policy_search.tasks import Task, get_task
+
+    what = None
+    if isinstance(env, Task):
+        registered = env.env_id in gymnasium.registry
+        if not registered or env != get_task(env.env_id):
+            what = f"a Task {env.env_id!r} other than get_task's"
+    elif not isinstance(env, str):
+        spec = getattr(env, "spec", None)
+        if spec is None or spec.id not in gymnasium.registry:
+            what = f"a {type(env.unwrapped).__name__} with no registered spec"
+        else:
+            reg, parts = gymnasium.spec(spec.id), []
+            if spec.kwargs != reg.kwargs:
+                parts.append(f"kwargs {dict(spec.kwargs)}")
+            if spec.max_episode_steps != reg.max_episode_steps:
+                parts.append(f"max_episode_steps={spec.max_episode_steps}")
+            if spec.additional_wrappers:
+                parts.append("wrappers " + ", ".join(w.name for w in spec.additional_wrappers))
+            what = f"{spec.id} with {'; '.join(parts)}" if parts else None
+    return {
+        "env": what,
+        "functions": sorted(k for k, v in user.items() if v is not None),
+        "policy": None if policy is None else type(policy).__name__,
+    }
+
+
+def check_made_from(path: Path, state: dict[str, Any], env: Any, kwargs: dict[str, Any]) -> None:
+    """One-line error where a checkpoint's agent was built from pieces (``made_from``) that
+    the load does not pass again (checkpoints from before the record: no check)."""
+    made = state.get("made_from") or {}
+    missing = [f"env= ({made['env']})"] if made.get("env") and env is None else []
+    missing += [f"{n}=" for n in made.get("functions", []) if kwargs.get(n) is None]
+    if made.get("policy") and kwargs.get("policy") is None:
+        missing.append(f"policy= (a {made['policy']})")
+    if missing:
+        raise ValueError(
+            f"{path}: the agent was built from your own pieces, which a checkpoint cannot hold; "
+            f"pass {', '.join(missing)} to load it"
+        )
+
+
 def save_agent(agent: Any, path: Path) -> None:
     """Write a :class:`~agents.bps.BayesPolicySearchAgent` to ``path``."""
     policy = agent.policy
@@ -165,6 +214,7 @@ def save_agent(agent: Any, path: Path) -> None:
         "rollout_generator": agent.rollout_generator.get_state(),
         "action_rng": rng_state(agent.action_rng),
         "history": agent.history,
+        "made_from": agent.made_from,
     }
     atomic_save(state, path)
 
@@ -246,6 +296,7 @@ def load_agent(cls: type, path: Path, env: Any = None, **kwargs: Any) -> Any:
     state = read_checkpoint(path)
     if state.get("agent") != cls.__name__:
         raise ValueError(f"{path} is a {state.get('agent')} checkpoint, not {cls.__name__}")
+    check_made_from(path, state, env, kwargs)
     with describing(path):
         stored = dict(state["config"])
         # saved before the field existed: those agents ended no particle at a boundary, and a

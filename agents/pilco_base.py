@@ -72,6 +72,7 @@ class PILCOBaseAgent:
                 f"{name} is the shared base of the PILCO baselines and cannot run on its own; "
                 "use agents.PILCOAgent or agents.DeepPILCOAgent"
             )
+        self.made_from = persistence.made_from(env, {}, None)  # asked for again on load
         if isinstance(env, str):
             self.task = get_task(env)
             self.env = self.task.make_env()
@@ -82,7 +83,8 @@ class PILCOBaseAgent:
         if not self.task.can_make_env:
             raise ValueError(
                 f"{name}: cannot build a separate evaluation env for {self.task.env_id!r} (no "
-                f"gymnasium id or spec); register the env and pass its id, or give it a spec"
+                f"gymnasium id or spec, or a wrapper gymnasium cannot recreate); register the "
+                f"env and pass its id, or give it a spec and wrappers that record their arguments"
             )
         self.eval_env = self.task.make_env()
         self.S, self.A = check_env_spaces(self.env)
@@ -324,6 +326,7 @@ class PILCOBaseAgent:
             "data": {"X": self.X, "Y": self.Y, "x0": self.x0},
             "history": [dict(r) for r in self.history],
             "generators": [g.get_state() for g in self._generators()],
+            "made_from": self.made_from,
         }
         persistence.atomic_save(state, Path(path))
 
@@ -348,6 +351,7 @@ class PILCOBaseAgent:
                 f"{cls.__name__}.load: {os.fspath(path)!r} is not a {cls.__name__} checkpoint "
                 f"(found {state.get('agent')!r}); load it with the class that saved it"
             )
+        persistence.check_made_from(path, state, env, kwargs)
         saved_id = state.get("env_id")
         if env is not None:
             env_id = get_task(env).env_id if isinstance(env, str) else Task.from_env(env).env_id

@@ -91,6 +91,10 @@ class Task:
     """``terminal_fn`` came from the user (then imagined rollouts end where it says)"""
     user_boundary: bool = False
     """``boundary_fn`` came from the user (then imagined rollouts end at it)"""
+    rebuildable: bool = True
+    """whether fresh envs of this task can be built; False for a user's env object behind a
+    wrapper that gymnasium cannot recreate from the env's spec (one that does not record its
+    constructor arguments): the env is then used as it is, evaluation included"""
 
     def __post_init__(self) -> None:
         if self.reward_inputs not in ("sa", "sas"):
@@ -120,6 +124,11 @@ class Task:
     # ------------------------------------------------------------------ envs
     def make_env(self) -> gymnasium.Env:
         """A fresh env of this task, shaped where the task shapes."""
+        if not self.rebuildable:
+            raise ValueError(
+                f"cannot build a fresh {self.env_id!r}: the env object's wrappers cannot be "
+                "recreated from its spec; give them gymnasium.utils.RecordConstructorArgs"
+            )
         if self.env_factory is not None:
             env = self.env_factory()
             check_env_spaces(env)
@@ -130,6 +139,8 @@ class Task:
     @property
     def can_make_env(self) -> bool:
         """Whether :meth:`make_env` can build more envs (an id or a factory is known)."""
+        if not self.rebuildable:
+            return False
         return self.env_factory is not None or self.env_id in gymnasium.registry
 
     def wrap(self, env: gymnasium.Env) -> gymnasium.Env:
@@ -157,7 +168,9 @@ class Task:
         target_state: Any = None,
     ) -> Task:
         """The task of an env object: a thesis task's knowledge where ``env.spec.id`` is one,
-        with the user's functions taking precedence; a fresh env comes from ``env.spec``."""
+        with the user's functions taking precedence; a fresh env comes from ``env.spec``, its
+        wrappers included. Where gymnasium cannot recreate one of them, no fresh env is
+        built (``rebuildable=False``), rather than one without the user's wrapper."""
         check_env_spaces(env)
         spec = getattr(env, "spec", None)
         env_id = getattr(spec, "id", None)
@@ -166,9 +179,10 @@ class Task:
             name = env_id or type(env.unwrapped).__name__
             base = cls(name)
         factory = None
-        if spec is not None:
+        lost = [w.name for w in getattr(spec, "additional_wrappers", ()) if w.kwargs is None]
+        if spec is not None and not lost:
             factory = _spec_factory(spec)
-        changes: dict[str, Any] = {"env_factory": factory}
+        changes: dict[str, Any] = {"env_factory": factory, "rebuildable": not lost}
         if spec is not None and spec.kwargs:
             changes["make_kwargs"] = dict(spec.kwargs)
         if reward_fn is not None:

@@ -304,3 +304,61 @@ def test_feature_sampling_reaches_both_models():
     iid = BayesPolicySearchAgent("Pendulum-v1", tiny())
     assert iid.world.dynamics.features.sampling == "iid"
     assert not torch.equal(agent.world.dynamics.features.omega, iid.world.dynamics.features.omega)
+
+
+class _OnePerStep(gymnasium.Wrapper):
+    """A user's wrapper gymnasium cannot recreate from the spec (no RecordConstructorArgs):
+    the reward is 1 per step."""
+
+    def step(self, action):
+        obs, _, term, trunc, info = self.env.step(action)
+        return obs, 1.0, term, trunc, info
+
+
+def test_a_wrapped_env_is_evaluated_with_its_wrappers():
+    """Evaluation runs on the env the user gave, wrappers included: one gymnasium can rebuild
+    (ClipReward records its arguments) in fresh envs, one it cannot on the env itself."""
+    config = tiny(eval_episodes=2, max_episode_steps=25)
+    clipped = gymnasium.wrappers.ClipReward(gymnasium.make("Pendulum-v1"), 0.5, 1.0)
+    agent = BayesPolicySearchAgent(clipped, config, seed=0)
+    assert agent.task.can_make_env
+    agent.learn()
+    assert [h["eval/mean_return"] for h in agent.history] == [12.5, 12.5]  # 25 steps x 0.5
+    agent = BayesPolicySearchAgent(_OnePerStep(gymnasium.make("Pendulum-v1")), config, seed=0)
+    assert not agent.task.can_make_env
+    with pytest.raises(ValueError, match="cannot be recreated from its spec"):
+        agent.task.make_env()
+    agent.learn()
+    assert [h["eval/mean_return"] for h in agent.history] == [25.0, 25.0]
+    from agents import DDPGAgent
+
+    with pytest.raises(ValueError, match="pass eval_env="):
+        DDPGAgent(_OnePerStep(gymnasium.make("Pendulum-v1")))
+
+
+def test_load_asks_again_for_what_a_checkpoint_cannot_hold(tmp_path):
+    """A checkpoint holds no code or env objects: an agent built from the user's reward,
+    env object or policy module does not load without them (rather than on the task's own)."""
+    config = tiny(eval_episodes=0)
+    g5 = gymnasium.make("Pendulum-v1", g=5.0)
+    built = {
+        "reward_fn": ({"reward_fn": _point_reward}, "Pendulum-v1", "pass reward_fn="),
+        "env": ({}, g5, r"pass env= \(Pendulum-v1 with kwargs \{'g': 5.0\}\)"),
+        "policy": ({"policy": ReLUPolicy(3, 3, 1).double()}, "Pendulum-v1", "pass policy="),
+    }
+    for name, (kwargs, env, message) in built.items():
+        agent = BayesPolicySearchAgent(env, config, seed=0, **kwargs).learn(1)
+        agent.save(tmp_path / f"{name}.pt")
+        with pytest.raises(ValueError, match=message) as e:
+            BayesPolicySearchAgent.load(tmp_path / f"{name}.pt")
+        assert "\n" not in str(e.value)
+        again = {"env": gymnasium.make("Pendulum-v1", g=5.0)} if name == "env" else kwargs
+        loaded = BayesPolicySearchAgent.load(tmp_path / f"{name}.pt", **again)
+        assert loaded.history == agent.history
+        if name == "env":
+            assert loaded.env.unwrapped.g == 5.0
+    loaded = BayesPolicySearchAgent.load(tmp_path / "reward_fn.pt", reward_fn=_point_reward)
+    assert loaded.world.reward_fn is _point_reward
+    plain = BayesPolicySearchAgent(gymnasium.make("Pendulum-v1"), config, seed=0).learn(1)
+    plain.save(tmp_path / "plain.pt")
+    assert BayesPolicySearchAgent.load(tmp_path / "plain.pt").history == plain.history

@@ -339,6 +339,15 @@ def test_load_refuses_an_env_of_another_id(trained, tmp_path):
     assert PILCOAgent.load(tmp_path / "x.pt", env=gymnasium.make("Pendulum-v1")).num_episodes == 2
 
 
+def test_load_asks_again_for_an_env_object_an_id_would_not_rebuild(tmp_path):
+    agent = PILCOAgent(gymnasium.make("Pendulum-v1", g=5.0), TINY, seed=0)
+    agent.save(tmp_path / "g5.pt")
+    with pytest.raises(ValueError, match=r"pass env= \(Pendulum-v1 with kwargs \{'g': 5.0\}\)"):
+        PILCOAgent.load(tmp_path / "g5.pt")  # not quietly on Pendulum-v1's own g = 10
+    loaded = PILCOAgent.load(tmp_path / "g5.pt", env=gymnasium.make("Pendulum-v1", g=5.0))
+    assert loaded.env.unwrapped.g == 5.0
+
+
 SMALL = dataclasses.replace(TINY, episodes=3, eval_episodes=1, max_episode_steps=10)
 
 
