@@ -21,6 +21,7 @@ from stable_baselines3 import DDPG
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
+from agents import persistence
 from bayes_policy_search.envs import check_env_spaces
 from bayes_policy_search.envs.wrappers import FiniteCheckWrapper
 from bayes_policy_search.evaluation import evaluate
@@ -134,6 +135,7 @@ class DDPGAgent:
         eval_env: gymnasium.Env | None = None,
     ) -> None:
         self.task, self.env = resolve_task(env, {})
+        self.made_from = persistence.made_from(env, {}, None)  # asked for again on load
         env_id = self.env_id = self.task.env_id
         if eval_env is None:
             if not self.task.can_make_env:
@@ -213,6 +215,7 @@ class DDPGAgent:
             "seed": self.seed,
             "num_episodes": self.num_episodes,
             "env_steps": self.env_steps,
+            "made_from": self.made_from,
         }
         Path(os.fspath(path) + ".meta.json").write_text(json.dumps(meta))
 
@@ -226,6 +229,7 @@ class DDPGAgent:
         if not path.is_file() or not meta_path.is_file():
             raise FileNotFoundError(f"no DDPG checkpoint at {path} (and {meta_path.name})")
         meta = json.loads(meta_path.read_text())
+        persistence.check_made_from(path, meta, env, kwargs)
         agent = cls(env if env is not None else meta["env_id"], seed=meta["seed"], **kwargs)
         with open(path, "rb") as f:
             agent.model = DDPG.load(f, env=agent._train_env, device=agent.model.device)

@@ -32,6 +32,17 @@ def test_ddpg_learn_predict_save_load_round_trip(tmp_path):
     assert loaded.num_episodes == 2
 
 
+def test_ddpg_load_asks_again_for_an_env_object_an_id_would_not_rebuild(tmp_path):
+    import gymnasium
+
+    g5 = gymnasium.make("Pendulum-v1", g=5.0)
+    DDPGAgent(g5, TINY, seed=0, eval_env=gymnasium.make("Pendulum-v1", g=5.0)).save(tmp_path / "d")
+    with pytest.raises(ValueError, match=r"pass env= \(Pendulum-v1 with kwargs \{'g': 5.0\}\)"):
+        DDPGAgent.load(tmp_path / "d", config=TINY)  # not quietly on Pendulum-v1's own g = 10
+    loaded = DDPGAgent.load(tmp_path / "d", gymnasium.make("Pendulum-v1", g=5.0), config=TINY)
+    assert loaded.env.unwrapped.g == 5.0
+
+
 def test_ddpg_same_seed_identical():
     a = DDPGAgent("Pendulum-v1", TINY, seed=4).learn(episodes=2)
     b = DDPGAgent("Pendulum-v1", TINY, seed=4).learn(episodes=2)
