@@ -151,8 +151,16 @@ class Task:
 
     # ------------------------------------------------------------------ config
     def config(self, **overrides: Any) -> BPSConfig:
-        """The thesis settings of this task with ``overrides`` (fields of BPSConfig)."""
-        return BPSConfig(env_id=self.env_id, **{**self.settings, **overrides})
+        """The thesis settings of this task with ``overrides`` (fields of BPSConfig). A
+        nested config given as a dict (``cmaes={"generations": 30}``) is merged into the
+        task's own, so the task's other settings of it stay; an object replaces it whole."""
+        merged = dict(self.settings)
+        for key, value in overrides.items():
+            own = merged.get(key)
+            if isinstance(value, Mapping) and isinstance(own, Mapping):
+                value = {**own, **value}
+            merged[key] = value
+        return BPSConfig(env_id=self.env_id, **merged)
 
     # ------------------------------------------------------------------ user envs
     @classmethod
@@ -321,8 +329,11 @@ THESIS_TASKS: dict[str, Task] = {
             # keep 100): final evaluation >= 9100 on 6 of 10 seeds against 3, reach by 10 on 4
             # against 2, at 2x the time; on InvertedPendulum 256 held on 0 of 4 seeds against
             # 3 (docs/findings.md; inverteddoublependulum_features_256,
-            # invertedpendulum_features_256)
-            settings=_BULLET | {"features": 256},
+            # invertedpendulum_features_256).
+            # A CMA-ES population of 32 (16 elsewhere) for its 161 policy weights: reach 9100
+            # by episode 10 on 7 of 10 seeds against 4, held through 12 on 6 against 1, at
+            # about 2.4x the time (docs/findings.md; inverteddoublependulum_popsize_32)
+            settings=_BULLET | {"features": 256, "cmaes": {"popsize": 32}},
         ),
         # Not a thesis task; its true reward is the same cos(pole angle).
         Task(

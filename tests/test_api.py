@@ -362,3 +362,14 @@ def test_load_asks_again_for_what_a_checkpoint_cannot_hold(tmp_path):
     plain = BayesPolicySearchAgent(gymnasium.make("Pendulum-v1"), config, seed=0).learn(1)
     plain.save(tmp_path / "plain.pt")
     assert BayesPolicySearchAgent.load(tmp_path / "plain.pt").history == plain.history
+
+
+def test_a_nested_override_keeps_the_task_s_other_settings_of_it():
+    task = Task("Pendulum-v1", settings={"horizon": 20, "cmaes": {"popsize": 32}})
+    config = task.config(cmaes={"generations": 7})
+    assert (config.cmaes.popsize, config.cmaes.generations, config.horizon) == (32, 7, 20)
+    from bayes_policy_search.optim.cmaes import CMAESConfig
+
+    whole = task.config(cmaes=CMAESConfig(generations=7))  # an object: exactly that object
+    assert (whole.cmaes.popsize, whole.cmaes.generations) == (CMAESConfig().popsize, 7)
+    assert task.config().cmaes.popsize == 32 and task.settings["cmaes"] == {"popsize": 32}
