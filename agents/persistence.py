@@ -186,6 +186,8 @@ def check_made_from(path: Path, state: dict[str, Any], env: Any, kwargs: dict[st
     """One-line error where a checkpoint's agent was built from pieces (``made_from``) that
     the load does not pass again (checkpoints from before the record: no check)."""
     made = state.get("made_from") or {}
+    if not isinstance(made, dict):
+        raise ValueError(f"{path}: malformed made_from record ({type(made).__name__}, not a dict)")
     missing = [f"env= ({made['env']})"] if made.get("env") and env is None else []
     missing += [f"{n}=" for n in made.get("functions", []) if kwargs.get(n) is None]
     if made.get("policy") and kwargs.get("policy") is None:

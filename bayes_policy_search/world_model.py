@@ -180,13 +180,19 @@ class WorldModel:
         return x if self.config.reward_inputs == "sa" else torch.cat([x, s_next], -1)
 
     def add_episode(self, ep: Episode) -> None:
+        k = self.config.action_repeat
+        steps = ep.step_env_steps if ep.step_env_steps is not None else np.full(ep.steps, k)
+        steps = np.asarray(steps, dtype=np.int64).reshape(-1)
+        if len(steps) != ep.steps:  # checked before anything is stored
+            raise ValueError(
+                f"Episode.step_env_steps has {len(steps)} entries for {ep.steps} steps; give one "
+                "per transition, or None"
+            )
         for key, arr in zip(
             _DATA_KEYS, (ep.observations, ep.actions, ep.rewards, ep.next_observations)
         ):
             self.data[key].append(np.asarray(arr, dtype=np.float64))
-        k = self.config.action_repeat
-        steps = ep.step_env_steps if ep.step_env_steps is not None else np.full(ep.steps, k)
-        self.step_env_steps.append(np.asarray(steps, dtype=np.int64).reshape(ep.steps))
+        self.step_env_steps.append(steps)
 
     def _recalibrate(self) -> None:
         """Held-out variance scales of the fitted models on the episodes they have not seen

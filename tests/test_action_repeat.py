@@ -227,3 +227,12 @@ def test_a_loaded_agent_logs_on_from_its_env_steps(tmp_path):
     acc.Reload()
     steps = [e.step for e in acc.Scalars("rollout/episode_return_by_env_steps")]
     assert steps == [40, 80, 120]
+
+
+def test_step_env_steps_of_another_length_is_refused_before_anything_is_stored():
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=3).learn(1)
+    obs = np.zeros((3, 3))
+    ep = Episode(0.0, 3, obs, np.zeros((3, 1)), np.zeros(3), obs, False, None, np.array([2, 2]))
+    with pytest.raises(ValueError, match="step_env_steps has 2 entries for 3 steps"):
+        agent.world.add_episode(ep)
+    assert agent.world.num_episodes == 1 and len(agent.world.step_env_steps) == 1

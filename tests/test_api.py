@@ -373,3 +373,12 @@ def test_a_nested_override_keeps_the_task_s_other_settings_of_it():
     whole = task.config(cmaes=CMAESConfig(generations=7))  # an object: exactly that object
     assert (whole.cmaes.popsize, whole.cmaes.generations) == (CMAESConfig().popsize, 7)
     assert task.config().cmaes.popsize == 32 and task.settings["cmaes"] == {"popsize": 32}
+
+
+def test_a_malformed_made_from_record_is_a_one_line_error(tmp_path):
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0), seed=0).learn(1)
+    agent.save(tmp_path / "a.pt")
+    state = persistence.read_checkpoint(tmp_path / "a.pt")
+    persistence.atomic_save({**state, "made_from": ["env"]}, tmp_path / "a.pt")
+    with pytest.raises(ValueError, match="malformed made_from record"):
+        BayesPolicySearchAgent.load(tmp_path / "a.pt")
