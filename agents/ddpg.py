@@ -228,10 +228,33 @@ class DDPGAgent:
         meta_path = Path(os.fspath(path) + ".meta.json")
         if not path.is_file() or not meta_path.is_file():
             raise FileNotFoundError(f"no DDPG checkpoint at {path} (and {meta_path.name})")
-        meta = json.loads(meta_path.read_text())
+        meta = _read_meta(meta_path)
         persistence.check_made_from(path, meta, env, kwargs)
         agent = cls(env if env is not None else meta["env_id"], seed=meta["seed"], **kwargs)
         with open(path, "rb") as f:
-            agent.model = DDPG.load(f, env=agent._train_env, device=agent.model.device)
+            try:
+                agent.model = DDPG.load(f, env=agent._train_env, device=agent.model.device)
+            except (ValueError, KeyError, EOFError) as e:  # SB3's "wasn't a zip-file", ...
+                raise ValueError(f"{path} is not a readable SB3 DDPG checkpoint ({e})") from e
         agent.num_episodes, agent.env_steps = meta["num_episodes"], meta["env_steps"]
         return agent
+
+
+_META_FIELDS = {"env_id": str, "seed": int, "num_episodes": int, "env_steps": int}
+
+
+def _read_meta(meta_path: Path) -> dict[str, Any]:
+    """The ``.meta.json`` beside a DDPG checkpoint; ValueError naming the file if it is not
+    the JSON object :meth:`DDPGAgent.save` writes."""
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{meta_path} is corrupt (not JSON: {e}); save the agent again") from e
+    if not isinstance(meta, dict):
+        raise ValueError(f"{meta_path} is corrupt (not a JSON object); save the agent again")
+    for key, kind in _META_FIELDS.items():
+        if key not in meta or not isinstance(meta[key], kind) or isinstance(meta[key], bool):
+            raise ValueError(
+                f"{meta_path} is corrupt (no {kind.__name__} {key!r}); save the agent again"
+            )
+    return meta

@@ -99,3 +99,22 @@ def test_ddpg_bad_input():
         DDPGAgent("CartPole-v1")
     with pytest.raises(ValueError, match="episodes"):
         DDPGAgent("Pendulum-v1", TINY).learn(episodes=0)
+
+
+@pytest.mark.parametrize(
+    ("meta", "zip_bytes", "message"),
+    [
+        ('{"env_id": "Pendulum-v1", "se', None, r"ddpg\.meta\.json is corrupt \(not JSON"),
+        ("[1, 2]", None, r"ddpg\.meta\.json is corrupt \(not a JSON object\)"),
+        ('{"env_id": "Pendulum-v1"}', None, r"ddpg\.meta\.json is corrupt \(no int 'seed'\)"),
+        (None, b"not a zip", r"ddpg is not a readable SB3 DDPG checkpoint"),
+    ],
+)
+def test_ddpg_load_of_a_corrupt_checkpoint_is_a_one_line_error(tmp_path, meta, zip_bytes, message):
+    DDPGAgent("Pendulum-v1", TINY, seed=0).save(tmp_path / "ddpg")
+    if meta is not None:
+        (tmp_path / "ddpg.meta.json").write_text(meta)
+    if zip_bytes is not None:
+        (tmp_path / "ddpg").write_bytes(zip_bytes)
+    with pytest.raises(ValueError, match=message):
+        DDPGAgent.load(tmp_path / "ddpg", config=TINY)
