@@ -19,7 +19,7 @@ from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from bayes_policy_search.experiment import ExperimentMismatchError, ExperimentSpec
+from bayes_policy_search.experiment import ExperimentMismatchError, ExperimentSpec, list_specs
 from bayes_policy_search.overrides import is_int, merge_overrides
 from bayes_policy_search.rows import (
     ROW_SCHEMA,
@@ -33,7 +33,13 @@ from bayes_policy_search.rows import (
     versions,
 )
 
-__all__ = ["experiment_status", "resolve_config", "run_experiment", "run_seed"]
+__all__ = [
+    "current_configs",
+    "experiment_status",
+    "resolve_config",
+    "run_experiment",
+    "run_seed",
+]
 
 
 def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
@@ -196,6 +202,14 @@ def run_seed(spec: ExperimentSpec, seed: int) -> dict[str, Any]:
     if study is not None:
         row["regression"] = study
     return row
+
+
+def current_configs(experiments_dir: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """The resolved config (:func:`resolve_config`) of every spec in ``experiments_dir`` on
+    today's code, by experiment name: what the report compares old rows against."""
+    if not Path(experiments_dir).is_dir():
+        return {}
+    return {s.name: resolve_config(s)[1] for s in list_specs(experiments_dir)}
 
 
 def _matches(row: Mapping[str, Any], commit: str, sha: str) -> bool:

@@ -61,6 +61,7 @@ from bayes_policy_search.rows import (
 __all__ = [
     "SUMMARY_KEY",
     "Comparison",
+    "changed_settings",
     "collect_rows",
     "comparison_section",
     "experiment_section",
@@ -172,10 +173,17 @@ def load_comparisons(experiments_dir: str | os.PathLike | None) -> list[Comparis
 def markdown_sections(
     by_name: Mapping[str, Sequence[Mapping[str, Any]]],
     experiments_dir: str | os.PathLike | None = None,
+    current_configs: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, str]:
     """Markdown per marker key: one section per experiment (key = its name) and
-    :data:`SUMMARY_KEY`, the table across experiments. No trailing newline."""
+    :data:`SUMMARY_KEY`, the table across experiments. No trailing newline.
+
+    ``current_configs``: the resolved config each spec gives today (``agents.runner`` computes
+    it; this module never imports agents). The summary tables mark an experiment whose rows
+    were run with another value of a setting, e.g. before a default changed, so that no row
+    stands for a config it was not run with (:func:`changed_settings`)."""
     specs = _specs(by_name, experiments_dir)
+    configs = current_configs or {}
     sections = {
         name: regression_section(rows, specs[name])
         if is_regression(specs[name])
@@ -183,12 +191,14 @@ def markdown_sections(
         for name, rows in by_name.items()
     }
     learning = {n: r for n, r in by_name.items() if not is_regression(specs[n])}
-    sections[ALL_KEY] = summary_section(learning, specs)
+    sections[ALL_KEY] = summary_section(learning, specs, current_configs=configs)
     sections[SUMMARY_KEY] = sections[ALL_KEY]
     for comp in load_comparisons(experiments_dir):
         if comp.name == SUMMARY_KEY:  # the headline table's experiments, in its order
             headline = {n: learning[n] for n in comp.experiments if n in learning}
-            sections[SUMMARY_KEY] = summary_section(headline, specs, ordered=True)
+            sections[SUMMARY_KEY] = summary_section(
+                headline, specs, ordered=True, current_configs=configs
+            )
         elif any(n in learning for n in comp.experiments):
             sections[comp.name] = comparison_section(comp, learning, specs)
     return sections
@@ -322,15 +332,40 @@ def experiment_section(rows: Sequence[Mapping[str, Any]], spec: ExperimentSpec) 
     return "\n".join(lines)
 
 
+def changed_settings(row: Mapping[str, Any], config: Mapping[str, Any]) -> list[str]:
+    """The settings (dotted keys) whose value in ``row["config"]`` differs from ``config``.
+
+    Only keys the row records count: a setting added to the config since the row was run is
+    taken to default to the behaviour before it (the rule every new setting here follows), so
+    its absence is no change. A different value, e.g. a default that changed, is."""
+
+    def diff(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str) -> list[str]:
+        out = []
+        for key, value in old.items():
+            if key not in new:
+                continue
+            if isinstance(value, Mapping) and isinstance(new[key], Mapping):
+                out += diff(value, new[key], f"{prefix}{key}.")
+            elif value != new[key]:
+                out.append(prefix + key)
+        return out
+
+    return diff(row.get("config") or {}, config, "")
+
+
 def summary_section(
     by_name: Mapping[str, Sequence[Mapping[str, Any]]],
     specs: Mapping[str, ExperimentSpec],
     *,
     ordered: bool = False,
+    current_configs: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> str:
     """One line per experiment (sorted by name, or in ``by_name``'s order with ``ordered``):
     target, reach and stays counts, medians of the first episode at the threshold (over the
-    seeds that get there), final evaluation and wall time."""
+    seeds that get there), final evaluation and wall time. An experiment named in
+    ``current_configs`` whose rows differ from it (:func:`changed_settings`) has "(since
+    changed: KEYS)" after its commit."""
+    configs = current_configs or {}
     head = [
         "experiment",
         "agent",
@@ -364,7 +399,11 @@ def summary_section(
         final = num(median([s.final for s in summaries if s.final is not None]))
         wall = f"{median([s.wall_s for s in summaries]):.0f}"
         cells = [name, spec.agent, spec.env, str(n), str(spec.episodes), target, reach, stays]
+        changed = sorted(
+            {k for r in rows if name in configs for k in changed_settings(r, configs[name])}
+        )
         cells += [first, final, wall, commits(rows, short=True)]
+        cells[-1] += f" (since changed: {', '.join(changed)})" if changed else ""
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

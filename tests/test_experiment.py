@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.runner import experiment_status, resolve_config, run_experiment
+from agents.runner import current_configs, experiment_status, resolve_config, run_experiment
 from bayes_policy_search.experiment import ExperimentMismatchError, list_specs, load_spec
 from bayes_policy_search.report import (
+    changed_settings,
     collect_rows,
     kept_incumbent_changes,
     load_comparisons,
@@ -405,8 +406,27 @@ def test_ray_backend(tmp_path):
 def test_readme_and_results_tables_equal_what_the_rows_generate():
     """The generated regions of README.md and docs/results.md cannot drift from results/."""
     by_name, _ = collect_rows(ROOT / "results")
-    sections = markdown_sections(by_name, EXPERIMENTS)
+    sections = markdown_sections(by_name, EXPERIMENTS, current_configs(EXPERIMENTS))
     for md in (ROOT / "README.md", ROOT / "docs" / "results.md"):
         text = md.read_text()
         assert "<!-- report:" in text, md
         assert stale_regions(text, sections, str(md)) == [], f"run scripts/report.py --write {md}"
+
+
+def test_the_summary_marks_rows_of_a_setting_that_has_changed_since(smoke_results):
+    _, _, rows, _ = smoke_results
+    spec = load_spec(EXPERIMENTS / "smoke.toml")
+    today = resolve_config(spec)[1]
+    assert all(changed_settings(r, today) == [] for r in rows)
+    older = [{**r, "config": {**r["config"], "cmaes": {**r["config"]["cmaes"]}}} for r in rows]
+    older[0]["config"]["cmaes"]["popsize"] = today["cmaes"]["popsize"] + 1  # a default since
+    older[1]["config"]["horizon"] = today["horizon"] + 1
+    del older[1]["config"]["gamma"]  # a setting added since: its default keeps the old runs
+    assert changed_settings(older[0], today) == ["cmaes.popsize"]
+    assert changed_settings(older[1], today) == ["horizon"]
+    line = markdown_sections({"smoke": older}, EXPERIMENTS, {"smoke": today})["all_experiments"]
+    assert "(since changed: cmaes.popsize, horizon) |" in line
+    assert (
+        "since changed"
+        not in markdown_sections({"smoke": rows}, EXPERIMENTS, {"smoke": today})["all_experiments"]
+    )
