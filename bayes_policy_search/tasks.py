@@ -243,6 +243,10 @@ _BULLET: dict[str, Any] = {
     # reset starts H = 150 of a 1000-step episode cannot see the cart drift into the rail's
     # end after step 150 (docs/findings.md; invertedpendulum_visited_starts at 01db2a6)
     "visited_starts": 0.5,
+    # a CMA-ES population of 32 (16 on the classic tasks): reach/stays 8/5 of 10 against 4/2 on
+    # InvertedPendulum at the same wall time, 7/6 against 4/1 on the double pendulum at 2.4x;
+    # on Pendulum it doubles the time of a run (docs/findings.md; *_popsize_32)
+    "cmaes": {"popsize": 32},
 }
 
 THESIS_TASKS: dict[str, Task] = {
@@ -330,10 +334,7 @@ THESIS_TASKS: dict[str, Task] = {
             # against 2, at 2x the time; on InvertedPendulum 256 held on 0 of 4 seeds against
             # 3 (docs/findings.md; inverteddoublependulum_features_256,
             # invertedpendulum_features_256).
-            # A CMA-ES population of 32 (16 elsewhere) for its 161 policy weights: reach 9100
-            # by episode 10 on 7 of 10 seeds against 4, held through 12 on 6 against 1, at
-            # about 2.4x the time (docs/findings.md; inverteddoublependulum_popsize_32)
-            settings=_BULLET | {"features": 256, "cmaes": {"popsize": 32}},
+            settings=_BULLET | {"features": 256},
         ),
         # Not a thesis task; its true reward is the same cos(pole angle).
         Task(
