@@ -228,6 +228,8 @@ class DDPGAgent:
         meta_path = Path(os.fspath(path) + ".meta.json")
         if not path.is_file() or not meta_path.is_file():
             raise FileNotFoundError(f"no DDPG checkpoint at {path} (and {meta_path.name})")
+        if "seed" in kwargs:  # not silently one or the other: the saved run's seed is its own
+            raise ValueError(f"{path} keeps the seed it was trained with; do not pass seed=")
         meta = _read_meta(meta_path)
         persistence.check_made_from(path, meta, env, kwargs)
         agent = cls(env if env is not None else meta["env_id"], seed=meta["seed"], **kwargs)

@@ -118,3 +118,9 @@ def test_ddpg_load_of_a_corrupt_checkpoint_is_a_one_line_error(tmp_path, meta, z
         (tmp_path / "ddpg").write_bytes(zip_bytes)
     with pytest.raises(ValueError, match=message):
         DDPGAgent.load(tmp_path / "ddpg", config=TINY)
+
+
+def test_ddpg_load_refuses_a_seed_of_its_own(tmp_path):
+    DDPGAgent("Pendulum-v1", TINY, seed=0).save(tmp_path / "ddpg")
+    with pytest.raises(ValueError, match="keeps the seed it was trained with"):
+        DDPGAgent.load(tmp_path / "ddpg", config=TINY, seed=3)
