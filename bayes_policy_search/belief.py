@@ -137,24 +137,42 @@ class TrackedPosterior:
         self.dtype, self.device = dtype, torch.device(device)
         self.fused = resolve_kernel(kernel, self.device) == "fused"
         kw64 = {"dtype": torch.float64, "device": self.device}
-        G, D, M = model.num_groups, model.num_features, model.targets_per_group
+        # D: the posterior's weights per group, the random features and any linear ones
+        G, D, M = model.num_groups, model.feature_dim, model.targets_per_group
         self.num_groups, self.num_features, self.num_targets = G, D, M
         chol = post.chol.detach()
         eye = torch.eye(D, dtype=chol.dtype, device=chol.device).expand(G, D, D)
         whiten = torch.linalg.solve_triangular(chol, eye, upper=False)  # L_0^-1, in float64
         self.whiten = whiten  # (G, D, D) float64, for the embedding probes
         feats = model.features
-        amp = feats.signal_std.detach().to(torch.float64) * math.sqrt(2.0 / D)  # (G,)
+        R = model.num_features  # random features; rows R: of the weights are linear ones
+        amp = feats.signal_std.detach().to(torch.float64) * math.sqrt(2.0 / R)  # (G,)
         # phi = amp cos(((x - x_mean) / x_std) Omega^T + b): fold the input normalisation into
         # the frequencies and phases, and amp into the matrices that multiply cos(.)
         freq_t = feats.scaled_frequencies().detach().to(torch.float64).transpose(-1, -2)
         x_mean, x_std = model.x_mean.to(torch.float64), model.x_std.to(torch.float64)
-        self.freq_t = (freq_t / x_std[:, None]).to(**kw64)  # (G, in, D)
-        shift = ((x_mean / x_std) @ freq_t).unsqueeze(1)  # (G, 1, D)
+        self.freq_t = (freq_t / x_std[:, None]).to(**kw64)  # (G, in, R)
+        shift = ((x_mean / x_std) @ freq_t).unsqueeze(1)  # (G, 1, R)
         self.phase = (feats.phase.to(torch.float64).unsqueeze(1) - shift).to(**kw64)
-        self.whiten_t = (amp[:, None, None] * whiten).transpose(-1, -2).contiguous().to(**kw64)
+        whiten_t = whiten.transpose(-1, -2)  # (G, D, D): phi @ whiten_t is psi
+        self.whiten_t = (amp[:, None, None] * whiten_t[:, :R]).contiguous().to(**kw64)
         w0 = blr.posterior_mean(post).detach()  # (G, D, M)
-        self.w0_amp = (amp[:, None, None] * w0).to(**kw64)
+        self.w0_amp = (amp[:, None, None] * w0[:, :R]).to(**kw64)
+        # linear features c ((x - x_mean) / x_std): x @ (c W / x_std) - (c x_mean / x_std) @ W
+        # for each matrix W that multiplies them (the whitening's and the mean's rows R:)
+        self.linear: tuple[Tensor, Tensor, Tensor, Tensor] | None = None
+        if model.linear:
+            c = model.linear_scale.detach().to(torch.float64)[:, None, None] / x_std[:, None]
+            lin_w, lin_m = c * whiten_t[:, R:], c * w0[:, R:]  # (G, in, D), (G, in, M)
+            self.linear = tuple(
+                t.contiguous().to(**kw64)
+                for t in (
+                    lin_w,
+                    -(x_mean @ lin_w).unsqueeze(1),
+                    lin_m,
+                    -(x_mean @ lin_m).unsqueeze(1),
+                )
+            )  # type: ignore[assignment]
         self.noise_var = post.noise_var.detach().to(**kw64)  # (G,)
         self.trace0 = whiten.pow(2).sum((-2, -1)).to(**kw64)  # tr(A_0^-1) = |L_0^-1|_F^2
         self.capacity = int(capacity) if self.track else 0
@@ -185,9 +203,14 @@ class TrackedPosterior:
     # ------------------------------------------------------------------ per step
     def features(self, x: Tensor) -> Features:
         """Whitened features and fitted-posterior mean at raw inputs ``x (B, in_dim)``."""
-        x = x.to(torch.float64)
-        cos = torch.baddbmm(self.phase, x.expand(self.num_groups, *x.shape), self.freq_t).cos_()
-        return Features(cos @ self.whiten_t, cos @ self.w0_amp)
+        x = x.to(torch.float64).expand(self.num_groups, *x.shape)
+        cos = torch.baddbmm(self.phase, x, self.freq_t).cos_()
+        if self.linear is None:
+            return Features(cos @ self.whiten_t, cos @ self.w0_amp)
+        lin_w, shift_w, lin_m, shift_m = self.linear
+        psi = torch.baddbmm(shift_w, x, lin_w).baddbmm_(cos, self.whiten_t)
+        mean = torch.baddbmm(shift_m, x, lin_m).baddbmm_(cos, self.w0_amp)
+        return Features(psi, mean)
 
     def predict(self, feats: Features) -> Prediction:
         """Predictive at ``feats`` under each particle's posterior (thesis 3.1: mean

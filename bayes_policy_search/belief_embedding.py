@@ -51,7 +51,7 @@ class BeliefEmbedding(nn.Module):
         self.include_mean = list(include_mean or [True] * len(models))
         if len(self.include_mean) != len(models):
             raise ValueError("include_mean needs one flag per model")
-        shapes = [(m.num_groups, m.num_features, m.targets_per_group) for m in models]
+        shapes = [(m.num_groups, m.feature_dim, m.targets_per_group) for m in models]
         n_stats = sum(G * D * M for (G, D, M), inc in zip(shapes, self.include_mean) if inc)
         n_cov = sum(G for G, _, _ in shapes) * self.dim
         self.num_models = len(models)

@@ -97,6 +97,13 @@ class BPSConfig:
     """model s' - s instead of s' (the thesis's text and seed code use s'; deltas fit better)"""
     kernel: Literal["se", "matern12", "matern32", "matern52"] = "se"
     """kernel of the random features: se, matern12, matern32, matern52"""
+    linear_features: bool = False
+    """the dynamics models' kernel is SE + linear: the standardised inputs are appended to the
+    random features, with a fitted amplitude (models/regressor.py). Not in the thesis (SE
+    alone); off the data an SE model returns to its prior mean, a linear part carries the
+    data's trend on"""
+    reward_linear_features: bool = False
+    """the same for the learned reward model (LML-fitted; not with a hand-set reward_prior)"""
     feature_sampling: Literal["iid", "qmc"] = "iid"
     """how the random features' frequencies and phases are drawn, for the dynamics and the
     learned reward: iid (thesis) or qmc, a scrambled Sobol sequence (models/features.py),
@@ -267,6 +274,11 @@ class BPSConfig:
                 "incumbent_own_fit keeps a kept policy's belief input on its own fit, and "
                 "belief_input=False gives the policy none: drop incumbent_own_fit or set "
                 "belief_input=True"
+            )
+        if self.reward_linear_features and self.reward_prior is not None:
+            raise ValueError(
+                "reward_linear_features needs an LML-fitted reward model, and reward_prior "
+                "hand-sets its hyperparameters: drop one of them"
             )
         if self.reward_prior_check is not None and self.reward_prior_check <= 0:
             raise ValueError(

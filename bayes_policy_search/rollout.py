@@ -368,7 +368,7 @@ def _check_input_models(
 ) -> None:
     """Input models must be laid out as the simulating ones, so the embedding fits both."""
     sim = [dynamics] + ([reward_model] if reward_model is not None else [])
-    shape = lambda m: (m.in_dim, m.out_dim, m.num_groups, m.num_features)  # noqa: E731
+    shape = lambda m: (m.in_dim, m.out_dim, m.num_groups, m.feature_dim)  # noqa: E731
     if [shape(m) for m in models] != [shape(m) for m in sim]:
         raise ValueError(
             "input_models must match the simulating models (dynamics, then the learned "

@@ -90,7 +90,7 @@ class WorldModel:
             S + A, S, c.features, shared_covariance=c.shared_covariance, delta=c.delta_targets,
             kernel=c.kernel, feature_sampling=c.feature_sampling,
             noise_std_floor=c.noise_std_floor, max_lengthscale=c.max_lengthscale,
-            max_snr=c.max_snr, seed=seeds.int("dynamics_features"),
+            max_snr=c.max_snr, linear=c.linear_features, seed=seeds.int("dynamics_features"),
         )  # fmt: skip
         self.prior_rejected = False  # the hand-set reward prior, until the data reject it
         self.reward_model: BLRRegressor | None = None
@@ -160,6 +160,7 @@ class WorldModel:
                 "noise_std_floor": c.noise_std_floor,
                 "max_lengthscale": c.reward_max_lengthscale,
                 "max_snr": c.max_snr,
+                "linear": c.reward_linear_features,
             }
         else:
             extra = {

@@ -175,3 +175,57 @@ def test_hyperparameter_penalty_formula():
     assert math.isclose(float(m.hyperparameter_penalty()), slow, rel_tol=1e-12)
     with pytest.raises(ValueError, match="max_snr"):
         BLRRegressor(3, 1, 8, max_snr=0.5)
+
+
+def test_linear_features_are_the_se_plus_linear_kernel():
+    """phi(x) . phi(y) with ``linear=True``: the random features' inner product plus
+    ``sl^2 x.y / in_dim``, written out by hand."""
+    m = BLRRegressor(3, 2, 40, linear=True, linear_std=1.7)
+    plain = BLRRegressor(3, 2, 40)  # the same seed: the same random features
+    g = torch.Generator().manual_seed(3)
+    x, y = torch.randn(5, 3, generator=g, dtype=f64), torch.randn(4, 3, generator=g, dtype=f64)
+    assert m.feature_dim == 43 and plain.feature_dim == 40
+    k = m.phi(x) @ m.phi(y).mT  # (G, 5, 4)
+    slow = torch.zeros(2, 5, 4, dtype=f64)
+    for gi in range(2):
+        for i in range(5):
+            for j in range(4):
+                rff = float(plain.phi(x[i])[gi] @ plain.phi(y[j])[gi])
+                slow[gi, i, j] = rff + 1.7**2 * float(x[i] @ y[j]) / 3
+    torch.testing.assert_close(k, slow, rtol=1e-12, atol=1e-12)
+
+
+def test_linear_features_carry_a_linear_trend_past_the_data():
+    g = torch.Generator().manual_seed(4)
+    x = torch.rand(80, 2, generator=g, dtype=f64) * 2 - 1
+    y = (2 * x[:, :1] - x[:, 1:] + 0.2 * torch.sin(3 * x[:, :1])) + 0.01 * torch.randn(
+        80, 1, generator=g, dtype=f64
+    )
+    far = torch.tensor([[4.0, -3.0], [-4.0, 2.0]], dtype=f64)
+    truth = 2 * far[:, :1] - far[:, 1:] + 0.2 * torch.sin(3 * far[:, :1])
+    errors = {}
+    for linear in (False, True):
+        m = BLRRegressor(2, 1, 50, linear=linear)
+        m.fit(x, y)
+        errors[linear] = float((m.predict(far)[0] - truth).abs().max())
+    # SE alone returns to the prior mean (errors of several units); SE + linear follows on
+    assert errors[True] < 0.5 < 2.0 < errors[False], errors
+
+
+def test_linear_features_state_dict_round_trip_and_penalty():
+    x, y = _sinc_data()
+    m = BLRRegressor(1, 1, 30, linear=True, max_snr=200.0)
+    m.fit(x, y, iterations=5)
+    copy = BLRRegressor(1, 1, 30, linear=True)
+    copy.load_state_dict(m.state_dict())
+    xq = torch.linspace(-5, 5, 7, dtype=f64).unsqueeze(-1)
+    torch.testing.assert_close(copy.predict(xq), m.predict(xq), rtol=0, atol=0)
+    with torch.no_grad():
+        m.log_linear_std.fill_(4.0)
+    sigma = float(m.noise_var[0].sqrt())
+    lin = (math.log(math.exp(4.0) / sigma) / math.log(200.0)) ** 30
+    se = (math.log(float(m.features.signal_std[0]) / sigma) / math.log(200.0)) ** 30
+    ls = (float(m.features.log_lengthscale[0, 0]) / math.log(100.0)) ** 30
+    assert math.isclose(float(m.hyperparameter_penalty()), lin + se + ls, rel_tol=1e-10)
+    with pytest.raises(ValueError, match="linear_std"):
+        BLRRegressor(1, 1, 30, linear=True, linear_std=0.0)

@@ -13,16 +13,16 @@ f64 = torch.float64
 S, A = 2, 1
 
 
-def _fitted_models(shared=False, seed=0):
+def _fitted_models(shared=False, seed=0, linear=False):
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(60, S + A, generator=g, dtype=f64)
     s_next = (
         x[:, :S] + 0.1 * torch.sin(x[:, 1:3]) + 0.05 * torch.randn(60, S, generator=g, dtype=f64)
     )
     r = -(x[:, :1] ** 2) + 0.1 * torch.randn(60, 1, generator=g, dtype=f64)
-    dyn = BLRRegressor(S + A, S, 12, delta=True, shared_covariance=shared, seed=seed)
+    dyn = BLRRegressor(S + A, S, 12, delta=True, shared_covariance=shared, seed=seed, linear=linear)
     dyn.fit(x, s_next, iterations=10)
-    rew = BLRRegressor(S + A, 1, 9, seed=seed + 1)
+    rew = BLRRegressor(S + A, 1, 9, seed=seed + 1, linear=linear)
     rew.fit(x, r, iterations=10)
     return dyn, rew
 
@@ -88,9 +88,11 @@ def _reference(dyn, rew, policy, emb, theta, s0, noise, H, gamma, track):
 @pytest.mark.parametrize("kernel", ["fused", "torch"])
 @pytest.mark.parametrize("track", [True, False])
 @pytest.mark.parametrize("belief_input", [True, False])
-@pytest.mark.parametrize("shared", [False, True])
-def test_batched_engine_equals_per_particle_loop(track, belief_input, shared, kernel):
-    dyn, rew = _fitted_models(shared)
+@pytest.mark.parametrize(
+    ("shared", "linear"), [(False, False), (True, False), (False, True), (True, True)]
+)
+def test_batched_engine_equals_per_particle_loop(track, belief_input, shared, linear, kernel):
+    dyn, rew = _fitted_models(shared, linear=linear)
     K = 3 if belief_input else 0
     policy = _policy(K)
     emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5)) if K else None
@@ -212,11 +214,12 @@ def test_engine_rejects_bad_arguments():
         )
 
 
+@pytest.mark.parametrize("linear", [False, True])
 @pytest.mark.parametrize("kernel", ["fused", "torch"])
-def test_tracked_posterior_many_updates_equal_cholesky_updates_and_dense_belief(kernel):
+def test_tracked_posterior_many_updates_equal_cholesky_updates_and_dense_belief(kernel, linear):
     from bayes_policy_search.belief import DenseBelief
 
-    dyn, _rew = _fitted_models(shared=True)
+    dyn, _rew = _fitted_models(shared=True, linear=linear)
     emb = BeliefEmbedding([dyn], 3, torch.Generator().manual_seed(2))
     B, T = 3, 40
     tp = TrackedPosterior(dyn, B, capacity=T, kernel=kernel)

@@ -11,6 +11,12 @@ Inputs are standardised with the data's statistics, targets are ``y`` or ``y - x
 output. Hyperparameters (length-scales, signal amplitude, noise) maximise the log marginal
 likelihood by L-BFGS in float64, the noise kept above a floor so that it cannot collapse on
 deterministic data.
+
+``linear=True`` (not in the thesis) appends the ``in_dim`` standardised inputs, scaled by a
+fitted ``sl / sqrt(in_dim)``, to the random features: the kernel is SE + linear,
+``k(x, y) = k_SE(x, y) + sl^2 x.y / in_dim`` (a GP with a Bayesian linear mean). Off the
+data an SE model returns to the prior mean; the linear part carries the trend of the data
+on instead (Pendulum's velocity change is linear in sin(theta) and the torque).
 """
 
 from __future__ import annotations
@@ -54,7 +60,11 @@ class BLRRegressor(nn.Module):
             hand-set hyperparameters in raw units).
         max_lengthscale: soft bound on the fitted length-scales relative to the input std
             (and ``1 / max_lengthscale`` below), see :meth:`hyperparameter_penalty`; None: none.
-        max_snr: soft bound on the fitted signal-to-noise ratio ``tau sf / sigma``; None: none.
+        max_snr: soft bound on the fitted signal-to-noise ratio ``tau sf / sigma`` (and
+            ``tau sl / sigma``); None: none.
+        linear: append the standardised inputs to the features (module docstring); the
+            posterior then has ``feature_dim = num_features + in_dim`` weights per group.
+        linear_std: initial (or fixed) ``sl``, the linear part's amplitude.
         seed: seed of the random features (drawn once, stored as buffers).
     """
 
@@ -76,6 +86,8 @@ class BLRRegressor(nn.Module):
         normalize_targets: bool = True,
         max_lengthscale: float | None = 100.0,
         max_snr: float | None = 500.0,
+        linear: bool = False,
+        linear_std: float = 1.0,
         seed: int = 0,
     ) -> None:
         super().__init__()
@@ -86,6 +98,7 @@ class BLRRegressor(nn.Module):
             ("noise_std", noise_std),
             ("prior_std", prior_std),
             ("noise_std_floor", noise_std_floor),
+            ("linear_std", linear_std),
         ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, received {v}")
@@ -103,6 +116,8 @@ class BLRRegressor(nn.Module):
             )
         self.in_dim, self.out_dim = int(in_dim), int(out_dim)
         self.num_features = int(num_features)
+        self.linear = bool(linear)
+        self.feature_dim = self.num_features + (self.in_dim if self.linear else 0)
         self.shared_covariance = bool(shared_covariance)
         self.delta = bool(delta)
         self.normalize_targets = bool(normalize_targets)
@@ -123,6 +138,10 @@ class BLRRegressor(nn.Module):
             generator=gen,
             sampling=feature_sampling,
         )
+        if self.linear:
+            self.log_linear_std = nn.Parameter(
+                torch.full((G,), math.log(linear_std), dtype=torch.float64)
+            )
         excess = noise_std**2 - noise_std_floor**2
         self.log_noise_excess = nn.Parameter(
             torch.full((G,), 0.5 * math.log(excess), dtype=torch.float64)
@@ -166,6 +185,11 @@ class BLRRegressor(nn.Module):
                 - 0.5 * self.noise_var.log()
             )
             pen = pen + (log_snr / math.log(self.max_snr)).pow(p).sum()
+            if self.linear:
+                log_snr = (
+                    self.log_linear_std + 0.5 * self.prior_var.log() - 0.5 * self.noise_var.log()
+                )
+                pen = pen + (log_snr / math.log(self.max_snr)).pow(p).sum()
         return pen
 
     # ------------------------------------------------------------------ transforms
@@ -202,11 +226,21 @@ class BLRRegressor(nn.Module):
             return t.squeeze(0)
         return t.squeeze(-1).movedim(0, -1)
 
+    @property
+    def linear_scale(self) -> Tensor:
+        """``(G,)`` factor of the linear features, ``sl / sqrt(in_dim)`` (``linear=True``)."""
+        return self.log_linear_std.exp() / math.sqrt(self.in_dim)
+
     def phi(self, x_norm: Tensor) -> Tensor:
-        """Features of normalised inputs: ``(..., in_dim) -> (G, ..., D)``."""
+        """Features of normalised inputs: ``(..., in_dim) -> (G, ..., feature_dim)``, the
+        random features then (``linear=True``) the scaled inputs."""
         lead = x_norm.shape[:-1]
-        flat = self.features(x_norm.reshape(-1, self.in_dim))  # (G, N, D)
-        return flat.reshape(self.num_groups, *lead, self.num_features)
+        flat_x = x_norm.reshape(-1, self.in_dim)
+        flat = self.features(flat_x)  # (G, N, D)
+        if self.linear:
+            lin = self.linear_scale[:, None, None] * flat_x.to(flat.dtype)  # (G, N, in_dim)
+            flat = torch.cat([flat, lin], -1)
+        return flat.reshape(self.num_groups, *lead, self.feature_dim)
 
     # ------------------------------------------------------------------ fitting
     def _posterior(self, xn: Tensor, tn: Tensor) -> blr.BLRPosterior:
@@ -258,7 +292,7 @@ class BLRRegressor(nn.Module):
             self.features.log_lengthscale,
             self.features.log_signal_std,
             self.log_noise_excess,
-        ]
+        ] + ([self.log_linear_std] if self.linear else [])
         if fit_hyperparameters and iterations > 0:
             self._lbfgs(params, xn, tn, iterations)
         with torch.no_grad():
