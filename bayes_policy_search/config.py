@@ -190,6 +190,13 @@ class BPSConfig:
     beats the incumbent's by more than this many standard errors of the difference (the
     particle-wise differences: both run on the same starts and noise). 0: the higher return
     wins. Not in the thesis; a guard against replacing a policy on Monte Carlo noise"""
+    incumbent_tolerance: float = 0.0
+    """with ``keep_incumbent``: the candidate replaces the incumbent only if its imagined return
+    beats the incumbent's by more than this fraction of the incumbent's ``|imagined return|``
+    (and by ``incumbent_margin`` standard errors). 0: any win. Not in the thesis. Why: on a
+    solved InvertedPendulum both policies' imagined returns sit at the maximum, and a
+    candidate won by 0.0001-0.06 of 105.7 (many standard errors, since both run on the same
+    draws) and then fell in the real episode (docs/findings.md)"""
     incumbent_own_fit: bool = False
     """with ``keep_incumbent`` and the belief input on: a kept incumbent's belief input goes on
     tracking the posteriors of the fit it was chosen under (in the check's imagined rollouts
@@ -263,8 +270,18 @@ class BPSConfig:
             raise ValueError(
                 f"incumbent_margin must be >= 0 (standard errors), received {self.incumbent_margin}"
             )
-        if not self.keep_incumbent and (self.incumbent_margin > 0 or self.incumbent_own_fit):
-            name = "incumbent_margin" if self.incumbent_margin > 0 else "incumbent_own_fit"
+        if not 0.0 <= self.incumbent_tolerance < 1.0:
+            raise ValueError(
+                f"incumbent_tolerance must be in [0, 1) (a fraction of the incumbent's imagined "
+                f"return), received {self.incumbent_tolerance}"
+            )
+        incumbent_options = {
+            "incumbent_margin": self.incumbent_margin > 0,
+            "incumbent_tolerance": self.incumbent_tolerance > 0,
+            "incumbent_own_fit": self.incumbent_own_fit,
+        }
+        if not self.keep_incumbent and any(incumbent_options.values()):
+            name = next(k for k, on in incumbent_options.items() if on)
             raise ValueError(
                 f"{name} applies to the incumbent check, which keep_incumbent=False turns off: "
                 f"drop {name} or set keep_incumbent=True"

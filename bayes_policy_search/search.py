@@ -130,7 +130,8 @@ class PolicySearch:
     ) -> tuple[Tensor, dict[str, float]]:
         """The better of two flat policies (``config.keep_incumbent``). Ties go to the
         candidate; with ``config.incumbent_margin`` > 0 it must win by that many standard
-        errors of the particle-wise difference (both run on the same starts and noise). With
+        errors of the particle-wise difference (both run on the same starts and noise), with
+        ``config.incumbent_tolerance`` > 0 by that fraction of ``|incumbent return|``. With
         ``incumbent_engine`` the incumbent runs there (its belief input on the fit it was
         chosen under, ``config.incumbent_own_fit``), on the same starts and noise."""
         if incumbent_engine is None:
@@ -150,7 +151,10 @@ class PolicySearch:
         inc_ret, cand_ret = returns.mean(-1).tolist()
         diff = returns[1] - returns[0]
         se = float(diff.std() / math.sqrt(diff.numel())) if diff.numel() > 1 else 0.0
-        keep = inc_ret > cand_ret - self.config.incumbent_margin * se
+        c = self.config
+        keep = cand_ret - inc_ret < max(
+            c.incumbent_margin * se, c.incumbent_tolerance * abs(inc_ret)
+        )
         keep = keep or not math.isfinite(cand_ret)
         scalars = {
             "cmaes/incumbent_return": inc_ret,

@@ -351,6 +351,36 @@ def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference
         assert scalars["cmaes/incumbent_diff_se"] == pytest.approx(se, rel=1e-9)
 
 
+def test_incumbent_tolerance_is_a_fraction_of_the_incumbents_imagined_return():
+    import dataclasses
+
+    agent, _config, n = _judged_agent()
+    gen = torch.Generator().manual_seed(4)
+    inc, cand = torch.randn(2, n, generator=gen, dtype=torch.float64)
+    state = agent.rollout_generator.get_state()
+    engine = agent.world.rollout_engine(agent.policy, 30, agent.device)
+    s0 = agent.world.sample_start_states(60, agent.rollout_generator)
+    rets = engine.evaluate(
+        torch.stack([inc, cand]), s0, engine.draw_noise(60, agent.rollout_generator)
+    ).returns.tolist()
+    (better, worse), (r_better, r_worse) = (
+        ((cand, inc), (rets[1], rets[0])) if rets[1] > rets[0] else ((inc, cand), rets)
+    )
+    # with the worse one as incumbent, the better must win by more than tol * |its return|
+    frac = (r_better - r_worse) / abs(r_worse)
+    for tol, expect in ((0.0, better), (0.9 * frac, better), (1.1 * frac, worse)):
+        agent.search.config = dataclasses.replace(agent.config, incumbent_tolerance=tol)
+        agent.rollout_generator.set_state(state)  # the same draws as above
+        chosen, scalars = agent.search.incumbent_check(worse, better, engine)
+        assert torch.equal(chosen, expect), tol
+        assert scalars["cmaes/incumbent_return"] == pytest.approx(r_worse, rel=1e-12)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="incumbent_tolerance must be in"):
+            tiny(incumbent_tolerance=bad)
+    with pytest.raises(ValueError, match="incumbent_tolerance applies to"):
+        tiny(keep_incumbent=False, incumbent_tolerance=0.01)
+
+
 def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     agent, _config, n = _judged_agent()
     still = torch.zeros(n, dtype=torch.float64)  # a = 0 everywhere
