@@ -325,54 +325,55 @@ def _judged_agent():
     return agent, config, agent.policy.num_params
 
 
-def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference():
-    import dataclasses
-
+def _two_policies_on_the_same_draws():
+    """A judged agent, two random policies (incumbent, candidate), the generator state the
+    check will draw from, and both policies' particle returns on those draws (the slow,
+    obvious judge the check is compared with)."""
     agent, _config, n = _judged_agent()
     gen = torch.Generator().manual_seed(4)
     inc, cand = torch.randn(2, n, generator=gen, dtype=torch.float64)
     state = agent.rollout_generator.get_state()
-    # the slow, obvious version: both policies on the same draws, then a textbook paired SE
     engine = agent.world.rollout_engine(agent.policy, 30, agent.device)
     s0 = agent.world.sample_start_states(60, agent.rollout_generator)
     rets = engine.evaluate(
         torch.stack([inc, cand]), s0, engine.draw_noise(60, agent.rollout_generator)
-    )
-    diff = (rets.particle_returns[1] - rets.particle_returns[0]).tolist()
+    ).particle_returns
+    return agent, engine, state, (inc, cand), rets
+
+
+def _checks_at(agent, engine, state, worse, better, field, threshold):
+    """The check of ``better`` against the incumbent ``worse`` with ``field`` at 0, just below
+    and just above ``threshold``: the candidate wins, wins, loses. Yields the scalars."""
+    import dataclasses
+
+    for value, expect in ((0.0, better), (0.9 * threshold, better), (1.1 * threshold, worse)):
+        agent.search.config = dataclasses.replace(agent.config, **{field: value})
+        agent.rollout_generator.set_state(state)  # the draws the returns were judged on
+        chosen, scalars = agent.search.incumbent_check(worse, better, engine)
+        assert torch.equal(chosen, expect), (field, value)
+        yield scalars
+
+
+def test_incumbent_margin_counts_standard_errors_of_the_particle_wise_difference():
+    agent, engine, state, (inc, cand), rets = _two_policies_on_the_same_draws()
+    # a textbook paired SE of the particle-wise differences
+    diff = (rets[1] - rets[0]).tolist()
     mean = sum(diff) / len(diff)
     se = math.sqrt(sum((d - mean) ** 2 for d in diff) / (len(diff) - 1) / len(diff))
     better, worse = (cand, inc) if mean > 0 else (inc, cand)
     z = abs(mean) / se  # how many standard errors the better one wins by
-    for margin, expect in ((0.0, better), (0.9 * z, better), (1.1 * z, worse)):
-        agent.search.config = dataclasses.replace(agent.config, incumbent_margin=margin)
-        agent.rollout_generator.set_state(state)  # the same draws as above
-        chosen, scalars = agent.search.incumbent_check(worse, better, engine)
-        assert torch.equal(chosen, expect), margin
+    for scalars in _checks_at(agent, engine, state, worse, better, "incumbent_margin", z):
         assert scalars["cmaes/incumbent_diff_se"] == pytest.approx(se, rel=1e-9)
 
 
 def test_incumbent_tolerance_is_a_fraction_of_the_incumbents_imagined_return():
-    import dataclasses
-
-    agent, _config, n = _judged_agent()
-    gen = torch.Generator().manual_seed(4)
-    inc, cand = torch.randn(2, n, generator=gen, dtype=torch.float64)
-    state = agent.rollout_generator.get_state()
-    engine = agent.world.rollout_engine(agent.policy, 30, agent.device)
-    s0 = agent.world.sample_start_states(60, agent.rollout_generator)
-    rets = engine.evaluate(
-        torch.stack([inc, cand]), s0, engine.draw_noise(60, agent.rollout_generator)
-    ).returns.tolist()
-    (better, worse), (r_better, r_worse) = (
-        ((cand, inc), (rets[1], rets[0])) if rets[1] > rets[0] else ((inc, cand), rets)
-    )
+    agent, engine, state, (inc, cand), rets = _two_policies_on_the_same_draws()
+    r_inc, r_cand = rets.mean(-1).tolist()
+    better, worse = (cand, inc) if r_cand > r_inc else (inc, cand)
+    r_better, r_worse = max(r_inc, r_cand), min(r_inc, r_cand)
     # with the worse one as incumbent, the better must win by more than tol * |its return|
     frac = (r_better - r_worse) / abs(r_worse)
-    for tol, expect in ((0.0, better), (0.9 * frac, better), (1.1 * frac, worse)):
-        agent.search.config = dataclasses.replace(agent.config, incumbent_tolerance=tol)
-        agent.rollout_generator.set_state(state)  # the same draws as above
-        chosen, scalars = agent.search.incumbent_check(worse, better, engine)
-        assert torch.equal(chosen, expect), tol
+    for scalars in _checks_at(agent, engine, state, worse, better, "incumbent_tolerance", frac):
         assert scalars["cmaes/incumbent_return"] == pytest.approx(r_worse, rel=1e-12)
     for bad in (-0.1, 1.0):
         with pytest.raises(ValueError, match="incumbent_tolerance must be in"):
