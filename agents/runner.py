@@ -39,6 +39,7 @@ __all__ = [
     "resolve_config",
     "run_experiment",
     "run_seed",
+    "setting_defaults",
 ]
 
 
@@ -210,6 +211,40 @@ def current_configs(experiments_dir: str | os.PathLike) -> dict[str, dict[str, A
     if not Path(experiments_dir).is_dir():
         return {}
     return {s.name: resolve_config(s)[1] for s in list_specs(experiments_dir)}
+
+
+def setting_defaults(experiments_dir: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """The defaults of each spec's agent config class (not its task's settings), by
+    experiment name: the value a setting a row does not record had when that row was run
+    (``report.changed_settings``)."""
+    if not Path(experiments_dir).is_dir():
+        return {}
+    by_agent: dict[str, dict[str, Any]] = {}
+    out = {}
+    for spec in list_specs(experiments_dir):
+        if spec.agent not in by_agent:
+            by_agent[spec.agent] = canonical(_default_config(spec.agent))
+        out[spec.name] = by_agent[spec.agent]
+    return out
+
+
+def _default_config(agent: str) -> dict[str, Any]:
+    """The agent's config class with every field at its default, as a dict."""
+    if agent in ("bps", "regression"):
+        from bayes_policy_search.config import BPSConfig
+
+        return BPSConfig().to_dict()
+    if agent == "ddpg":
+        from agents.ddpg import DDPGConfig
+
+        return dataclasses.asdict(DDPGConfig())
+    if agent == "pilco":
+        from agents.pilco import PILCOConfig
+
+        return dataclasses.asdict(PILCOConfig())
+    from agents.deep_pilco import DeepPILCOConfig
+
+    return dataclasses.asdict(DeepPILCOConfig())
 
 
 def _matches(row: Mapping[str, Any], commit: str, sha: str) -> bool:

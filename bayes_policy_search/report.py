@@ -174,6 +174,7 @@ def markdown_sections(
     by_name: Mapping[str, Sequence[Mapping[str, Any]]],
     experiments_dir: str | os.PathLike | None = None,
     current_configs: Mapping[str, Mapping[str, Any]] | None = None,
+    setting_defaults: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, str]:
     """Markdown per marker key: one section per experiment (key = its name) and
     :data:`SUMMARY_KEY`, the table across experiments. No trailing newline.
@@ -181,9 +182,11 @@ def markdown_sections(
     ``current_configs``: the resolved config each spec gives today (``agents.runner`` computes
     it; this module never imports agents). The summary tables mark an experiment whose rows
     were run with another value of a setting, e.g. before a default changed, so that no row
-    stands for a config it was not run with (:func:`changed_settings`)."""
+    stands for a config it was not run with (:func:`changed_settings`, with the defaults of
+    each experiment's agent config from ``setting_defaults``, by experiment name)."""
     specs = _specs(by_name, experiments_dir)
     configs = current_configs or {}
+    defaults = setting_defaults or {}
     sections = {
         name: regression_section(rows, specs[name])
         if is_regression(specs[name])
@@ -191,13 +194,15 @@ def markdown_sections(
         for name, rows in by_name.items()
     }
     learning = {n: r for n, r in by_name.items() if not is_regression(specs[n])}
-    sections[ALL_KEY] = summary_section(learning, specs, current_configs=configs)
+    sections[ALL_KEY] = summary_section(
+        learning, specs, current_configs=configs, setting_defaults=defaults
+    )
     sections[SUMMARY_KEY] = sections[ALL_KEY]
     for comp in load_comparisons(experiments_dir):
         if comp.name == SUMMARY_KEY:  # the headline table's experiments, in its order
             headline = {n: learning[n] for n in comp.experiments if n in learning}
             sections[SUMMARY_KEY] = summary_section(
-                headline, specs, ordered=True, current_configs=configs
+                headline, specs, ordered=True, current_configs=configs, setting_defaults=defaults
             )
         elif any(n in learning for n in comp.experiments):
             sections[comp.name] = comparison_section(comp, learning, specs)
@@ -332,25 +337,33 @@ def experiment_section(rows: Sequence[Mapping[str, Any]], spec: ExperimentSpec) 
     return "\n".join(lines)
 
 
-def changed_settings(row: Mapping[str, Any], config: Mapping[str, Any]) -> list[str]:
+def changed_settings(
+    row: Mapping[str, Any],
+    config: Mapping[str, Any],
+    defaults: Mapping[str, Any] | None = None,
+) -> list[str]:
     """The settings (dotted keys) whose value in ``row["config"]`` differs from ``config``.
 
-    Only keys the row records count: a setting added to the config since the row was run is
-    taken to default to the behaviour before it (the rule every new setting here follows), so
-    its absence is no change. A different value, e.g. a default that changed, is."""
+    A setting the row does not record was added to the config since the row was run, with a
+    default that keeps the behaviour before it (the rule every new setting here follows): it
+    counts as changed where today's value differs from that default in ``defaults`` (the
+    agent's config defaults; None: never). Settings the row has and today's config has not
+    are ignored."""
 
-    def diff(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str) -> list[str]:
+    def diff(old: Mapping[str, Any], new: Mapping[str, Any], dflt: Any, prefix: str) -> list[str]:
+        dflt = dflt if isinstance(dflt, Mapping) else None
         out = []
-        for key, value in old.items():
-            if key not in new:
-                continue
-            if isinstance(value, Mapping) and isinstance(new[key], Mapping):
-                out += diff(value, new[key], f"{prefix}{key}.")
-            elif value != new[key]:
+        for key, value in new.items():
+            if key in old:
+                if isinstance(old[key], Mapping) and isinstance(value, Mapping):
+                    out += diff(old[key], value, (dflt or {}).get(key), f"{prefix}{key}.")
+                elif old[key] != value:
+                    out.append(prefix + key)
+            elif dflt is not None and key in dflt and dflt[key] != value:
                 out.append(prefix + key)
         return out
 
-    return diff(row.get("config") or {}, config, "")
+    return diff(row.get("config") or {}, config, defaults, "")
 
 
 def summary_section(
@@ -359,13 +372,15 @@ def summary_section(
     *,
     ordered: bool = False,
     current_configs: Mapping[str, Mapping[str, Any]] | None = None,
+    setting_defaults: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> str:
     """One line per experiment (sorted by name, or in ``by_name``'s order with ``ordered``):
     target, reach and stays counts, medians of the first episode at the threshold (over the
     seeds that get there), final evaluation and wall time. An experiment named in
     ``current_configs`` whose rows differ from it (:func:`changed_settings`) has "(since
-    changed: KEYS)" after its commit."""
+    changed: KEYS)" after its commit (``setting_defaults``: see :func:`markdown_sections`)."""
     configs = current_configs or {}
+    defaults = setting_defaults or {}
     head = [
         "experiment",
         "agent",
@@ -400,7 +415,12 @@ def summary_section(
         wall = f"{median([s.wall_s for s in summaries]):.0f}"
         cells = [name, spec.agent, spec.env, str(n), str(spec.episodes), target, reach, stays]
         changed = sorted(
-            {k for r in rows if name in configs for k in changed_settings(r, configs[name])}
+            {
+                k
+                for r in rows
+                if name in configs
+                for k in changed_settings(r, configs[name], defaults.get(name))
+            }
         )
         cells += [first, final, wall, commits(rows, short=True)]
         cells[-1] += f" (since changed: {', '.join(changed)})" if changed else ""

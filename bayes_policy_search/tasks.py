@@ -316,7 +316,12 @@ THESIS_TASKS: dict[str, Task] = {
             target_state=(0.0, 0.0, 1.0, 0.0, 0.0),
             cost_weights=(1.0, 0.0, 1.0, 1.0, 0.0),
             solved_threshold=950.0,
-            settings=_BULLET,
+            # a candidate must beat the incumbent by 0.1% of its imagined return: once solved,
+            # both sit at the maximum and tiny wins replaced working policies (evaluations
+            # below 950 after the first reach: 12 of 77 against 25 of 77, seeds 0-15; stays
+            # 8 of 16 against 5). The double pendulum keeps 0: not measured there
+            # (docs/findings.md; invertedpendulum_tolerance, _tolerance_seeds_10_15)
+            settings=_BULLET | {"incumbent_tolerance": 0.001},
         ),
         # The reward is a function of the pre-step state only (see envs/rewards.py).
         Task(

@@ -19,7 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from agents.runner import current_configs  # noqa: E402
+from agents.runner import current_configs, setting_defaults  # noqa: E402
 from bayes_policy_search.report import (  # noqa: E402
     SUMMARY_KEY,
     collect_rows,
@@ -43,7 +43,12 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         by_name, skipped = collect_rows(args.results)
-        sections = markdown_sections(by_name, args.experiments, current_configs(args.experiments))
+        sections = markdown_sections(
+            by_name,
+            args.experiments,
+            current_configs(args.experiments),
+            setting_defaults(args.experiments),
+        )
         if args.check:
             bad = []
             for md in args.check:

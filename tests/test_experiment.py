@@ -14,7 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.runner import current_configs, experiment_status, resolve_config, run_experiment
+from agents.runner import (
+    current_configs,
+    experiment_status,
+    resolve_config,
+    run_experiment,
+    setting_defaults,
+)
 from bayes_policy_search.experiment import ExperimentMismatchError, list_specs, load_spec
 from bayes_policy_search.report import (
     changed_settings,
@@ -406,7 +412,9 @@ def test_ray_backend(tmp_path):
 def test_readme_and_results_tables_equal_what_the_rows_generate():
     """The generated regions of README.md and docs/results.md cannot drift from results/."""
     by_name, _ = collect_rows(ROOT / "results")
-    sections = markdown_sections(by_name, EXPERIMENTS, current_configs(EXPERIMENTS))
+    sections = markdown_sections(
+        by_name, EXPERIMENTS, current_configs(EXPERIMENTS), setting_defaults(EXPERIMENTS)
+    )
     for md in (ROOT / "README.md", ROOT / "docs" / "results.md"):
         text = md.read_text()
         assert "<!-- report:" in text, md
@@ -424,6 +432,16 @@ def test_the_summary_marks_rows_of_a_setting_that_has_changed_since(smoke_result
     del older[1]["config"]["gamma"]  # a setting added since: its default keeps the old runs
     assert changed_settings(older[0], today) == ["cmaes.popsize"]
     assert changed_settings(older[1], today) == ["horizon"]
+    # a setting added since whose value today is not its default: the old rows ran without it
+    defaults = setting_defaults(EXPERIMENTS)["smoke"]
+    assert defaults["gamma"] == today["gamma"]
+    assert changed_settings(older[1], today, defaults) == ["horizon"]
+    older_tol = {**rows[0], "config": {k: v for k, v in rows[0]["config"].items()}}
+    del older_tol["config"]["incumbent_tolerance"]
+    now = {**today, "incumbent_tolerance": 0.001}
+    assert changed_settings(older_tol, now) == []
+    assert changed_settings(older_tol, now, defaults) == ["incumbent_tolerance"]
+    assert changed_settings(older_tol, today, defaults) == []
     line = markdown_sections({"smoke": older}, EXPERIMENTS, {"smoke": today})["all_experiments"]
     assert "(since changed: cmaes.popsize, horizon) |" in line
     assert (
