@@ -56,6 +56,24 @@ CASES = [
     ("gamma 0", lambda: thesis_config("Pendulum-v1", gamma=0.0), ValueError, "gamma"),
     ("reward kind", lambda: thesis_config("Pendulum-v1", reward="oracle"), ValueError, "reward"),
     (
+        "linear reward features with a hand-set reward prior",
+        lambda: thesis_config("Pendulum-v1", reward_linear_features=True, reward_prior={}),
+        ValueError,
+        "reward_linear_features needs an LML-fitted reward model",
+    ),
+    (
+        "incumbent tolerance 1",
+        lambda: thesis_config("Pendulum-v1", incumbent_tolerance=1.0),
+        ValueError,
+        "incumbent_tolerance must be in",
+    ),
+    (
+        "linear_std 0",
+        lambda: BLRRegressor(2, 1, 5, linear=True, linear_std=0.0),
+        ValueError,
+        "linear_std",
+    ),
+    (
         "reward inputs",
         lambda: thesis_config("Pendulum-v1", reward_inputs="s"),
         ValueError,
