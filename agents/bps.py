@@ -106,7 +106,7 @@ class BayesPolicySearchAgent:
         self.config = c = resolve_config(config, self.task)
         self.env = with_action_repeat(self.env, c.action_repeat)
         self.seeds, self.device = Seeds(seed), as_device(device)
-        check_memory(c, S)
+        check_memory(c, S, A)
         self.seed, self.callback = self.seeds.seed, callback
         space = self.env.observation_space
         low = torch.as_tensor(np.asarray(space.low, np.float64))

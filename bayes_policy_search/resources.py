@@ -9,15 +9,20 @@ from bayes_policy_search.config import BPSConfig
 _HEADROOM = 0.8  # refuse above this fraction of the memory available now
 
 
-def rollout_bytes(config: BPSConfig, state_dim: int) -> int:
+def rollout_bytes(config: BPSConfig, state_dim: int, action_dim: int = 1) -> int:
     """Bytes of the belief histories of the largest batch of imagined rollouts a config runs:
     per model ``G x B x H`` rows of ``D`` features (``config.rollout_dtype``) plus float64
-    bookkeeping, with ``B`` candidates x particles (the search's or the checks')."""
+    bookkeeping, with ``B`` candidates x particles (the search's or the checks'). ``D``
+    counts the linear features of ``linear_features`` / ``reward_linear_features`` (one per
+    model input)."""
     c = config
     item = 8 if c.rollout_dtype == "float64" else 4
-    models = [(1 if c.shared_covariance else state_dim, c.features, state_dim)]
+    dyn_in = state_dim + action_dim
+    dyn_d = c.features + (dyn_in if c.linear_features else 0)
+    models = [(1 if c.shared_covariance else state_dim, dyn_d, state_dim)]
     if c.reward != "known":
-        models.append((1, c.reward_features, 1))
+        rew_in = dyn_in + (state_dim if c.reward_inputs != "sa" else 0)  # "task": at most sas
+        models.append((1, c.reward_features + (rew_in if c.reward_linear_features else 0), 1))
     horizon_check = c.incumbent_horizon or c.horizon
     batches = [
         (c.cmaes.popsize * c.particles, c.horizon),
@@ -49,9 +54,9 @@ def available_bytes() -> int | None:
         return None
 
 
-def check_memory(config: BPSConfig, state_dim: int) -> None:
+def check_memory(config: BPSConfig, state_dim: int, action_dim: int = 1) -> None:
     """A one-line ValueError if the rollouts of ``config`` cannot fit in memory here."""
-    need, have = rollout_bytes(config, state_dim), available_bytes()
+    need, have = rollout_bytes(config, state_dim, action_dim), available_bytes()
     if have is not None and need > _HEADROOM * have:
         raise ValueError(
             f"the imagined rollouts need about {need / 2**30:.1f} GiB (cmaes.popsize x "

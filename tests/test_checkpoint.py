@@ -33,8 +33,11 @@ def _same(a, b):
     assert len(da) == len(db) and all((x == y).all() for x, y in zip(da, db))
 
 
-def test_resume_continues_bit_for_bit(tmp_path):
-    cfg = tiny(episodes=4, eval_episodes=1)
+@pytest.mark.parametrize("linear", [False, True])
+def test_resume_continues_bit_for_bit(tmp_path, linear):
+    # with linear features the checkpoint also carries their fitted amplitudes
+    extra = {"linear_features": True, "reward_linear_features": True} if linear else {}
+    cfg = tiny(episodes=4, eval_episodes=1, **extra)
     full = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=5).learn(checkpoint_dir=tmp_path / "a")
     part = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=5).learn(
         2, checkpoint_dir=tmp_path / "b"

@@ -211,6 +211,9 @@ def test_sizes_that_cannot_fit_are_refused_up_front():
     small = rollout_bytes(thesis_config("Pendulum-v1"), 3)
     assert small < 2**30  # the thesis settings fit comfortably
     assert rollout_bytes(thesis_config("Pendulum-v1", eval_particles=400), 3) > small
+    # the linear features widen every history row by the model's inputs: S + A = 4 of D = 50
+    linear = rollout_bytes(thesis_config("Pendulum-v1", linear_features=True), 3)
+    assert small < linear < small * 54 / 50 + 1
 
 
 def test_ddpg_refuses_nan_observations_while_training():
