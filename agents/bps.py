@@ -227,9 +227,12 @@ class BayesPolicySearchAgent:
             if incumbent is not None:
                 incumbent = self._pool.share(incumbent, "incumbent")
         x0 = self.policy.get_flat()
+        last = None
+        if check and c.incumbent_bias_correction:  # the incumbent ran the last real episode
+            last = self.world.last_episode_return(c.incumbent_horizon or c.horizon)
         theta, found = self.search.run(
             x0, engine, judge, check_incumbent=check, on_generation=self._on_generation,
-            incumbent_engine=incumbent,
+            incumbent_engine=incumbent, last_episode=last,
         )  # fmt: skip
         self.policy.set_flat(theta)
         kept = found.get("cmaes/kept_incumbent", 0.0) == 1.0

@@ -197,6 +197,16 @@ class BPSConfig:
     solved InvertedPendulum both policies' imagined returns sit at the maximum, and a
     candidate won by 0.0001-0.06 of 105.7 (many standard errors, since both run on the same
     draws) and then fell in the real episode (docs/findings.md)"""
+    incumbent_bias_correction: bool = False
+    """with ``keep_incumbent``: before the comparison, the incumbent's imagined return is
+    corrected by the models' error on the incumbent's own last real episode, its real
+    discounted return over the check's horizon minus its imagined return from that episode's
+    start state (``cmaes/incumbent_bias``; ``cmaes/incumbent_return`` is the corrected value).
+    One start's error stands in for the error over all starts. Skipped for an episode that
+    stopped short of the horizon other than at a termination imagined particles observe. Not
+    in the thesis. Why: once solved, the models underrate the policy that worked (imagined 101
+    of a real 105.7 on InvertedPendulum), and a candidate they rate a little higher replaced
+    it and fell (docs/findings.md)"""
     incumbent_own_fit: bool = False
     """with ``keep_incumbent`` and the belief input on: a kept incumbent's belief input goes on
     tracking the posteriors of the fit it was chosen under (in the check's imagined rollouts
@@ -279,12 +289,20 @@ class BPSConfig:
             "incumbent_margin": self.incumbent_margin > 0,
             "incumbent_tolerance": self.incumbent_tolerance > 0,
             "incumbent_own_fit": self.incumbent_own_fit,
+            "incumbent_bias_correction": self.incumbent_bias_correction,
         }
         if not self.keep_incumbent and any(incumbent_options.values()):
             name = next(k for k, on in incumbent_options.items() if on)
             raise ValueError(
                 f"{name} applies to the incumbent check, which keep_incumbent=False turns off: "
                 f"drop {name} or set keep_incumbent=True"
+            )
+        check_steps = self.incumbent_horizon or self.horizon
+        if self.incumbent_bias_correction and (self.max_decisions or check_steps) < check_steps:
+            raise ValueError(
+                f"incumbent_bias_correction compares the incumbent's real return over the "
+                f"check's {check_steps} steps, and max_episode_steps ends episodes after "
+                f"{self.max_decisions}: set incumbent_horizon <= {self.max_decisions}"
             )
         if self.incumbent_own_fit and not self.belief_input:
             raise ValueError(

@@ -55,12 +55,13 @@ class PolicySearch:
         check_incumbent: bool,
         on_generation: Callable[[dict[str, Any]], None] | None = None,
         incumbent_engine: RolloutEngine | None = None,
+        last_episode: tuple[Tensor, float] | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """CMA-ES from ``x0 (n,)`` (warm start) plus ``config.restarts`` searches from fresh
         weights, the best judged on ``judge_engine``; then, with ``check_incumbent``, the
-        check against ``x0`` (run on ``incumbent_engine`` where given: see
-        :meth:`incumbent_check`). Returns the chosen ``(n,)`` vector and ``cmaes/*``
-        scalars."""
+        check against ``x0`` (run on ``incumbent_engine`` where given, and given
+        ``last_episode``: see :meth:`incumbent_check`). Returns the chosen ``(n,)`` vector and
+        ``cmaes/*`` scalars."""
         c = self.config
         reruns = [0]
         fixed = None
@@ -97,7 +98,7 @@ class PolicySearch:
             scalars.update(check)
         if check_incumbent:
             theta, check = self.incumbent_check(
-                x0.to(torch.float64), theta, judge_engine, incumbent_engine
+                x0.to(torch.float64), theta, judge_engine, incumbent_engine, last_episode
             )
             scalars.update(check)
         last = result.history[-1]
@@ -127,13 +128,21 @@ class PolicySearch:
         candidate: Tensor,
         engine: RolloutEngine,
         incumbent_engine: RolloutEngine | None = None,
+        last_episode: tuple[Tensor, float] | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """The better of two flat policies (``config.keep_incumbent``). Ties go to the
         candidate; with ``config.incumbent_margin`` > 0 it must win by that many standard
         errors of the particle-wise difference (both run on the same starts and noise), with
         ``config.incumbent_tolerance`` > 0 by that fraction of ``|incumbent return|``. With
         ``incumbent_engine`` the incumbent runs there (its belief input on the fit it was
-        chosen under, ``config.incumbent_own_fit``), on the same starts and noise."""
+        chosen under, ``config.incumbent_own_fit``), on the same starts and noise.
+
+        ``last_episode``: the incumbent's own last real episode as ``(start state, real
+        return over the check's horizon)`` (``WorldModel.last_episode_return``). With
+        ``config.incumbent_bias_correction`` the incumbent's imagined return is corrected by
+        the models' error on that episode, ``real - imagined from its start``, before the
+        comparison: where the models underrate a policy that worked, a candidate they rate
+        alike no longer replaces it."""
         if incumbent_engine is None:
             returns = self.judge([incumbent, candidate], engine)  # (2, P)
         else:
@@ -152,11 +161,20 @@ class PolicySearch:
         diff = returns[1] - returns[0]
         se = float(diff.std() / math.sqrt(diff.numel())) if diff.numel() > 1 else 0.0
         c = self.config
+        scalars: dict[str, float] = {}
+        if c.incumbent_bias_correction and last_episode is None:
+            scalars["cmaes/incumbent_bias_skipped"] = 1.0  # an episode short of the horizon
+        elif c.incumbent_bias_correction:
+            s0, real = last_episode
+            own = engine if incumbent_engine is None else incumbent_engine
+            bias = real - self.imagined_return(incumbent, s0, own)
+            scalars["cmaes/incumbent_bias"] = bias
+            inc_ret += bias if math.isfinite(bias) else 0.0
         keep = cand_ret - inc_ret < max(
             c.incumbent_margin * se, c.incumbent_tolerance * abs(inc_ret)
         )
         keep = keep or not math.isfinite(cand_ret)
-        scalars = {
+        scalars |= {
             "cmaes/incumbent_return": inc_ret,
             "cmaes/candidate_return": cand_ret,
             "cmaes/incumbent_diff_se": se,

@@ -413,6 +413,24 @@ class WorldModel:
         horizon = self.config.incumbent_horizon or self.config.horizon
         return self.rollout_engine(policy, horizon, device, self.policy_models)
 
+    def last_episode_return(self, horizon: int) -> tuple[Tensor, float] | None:
+        """The last real episode's start state ``(S,)`` and its discounted return over its
+        first ``horizon`` steps (``config.incumbent_bias_correction``). None where the episode
+        is shorter than ``horizon`` and did not end at the task's termination that imagined
+        particles end at (``config.imagined_termination``): an imagined rollout from its start
+        would then run steps the real one did not."""
+        obs, act, rew, nxt = (self.data[k][-1] for k in _DATA_KEYS)
+        if len(rew) < horizon:
+            c = self.config
+            if not (c.imagined_termination and self.terminal_fn is not None):
+                return None
+            last = [torch.as_tensor(a[-1:]) for a in (obs, act, nxt)]
+            if not bool(torch.as_tensor(self.terminal_fn(*last)).reshape(-1)[0]):
+                return None
+        r = rew[:horizon]
+        real = float(np.sum(r * self.config.gamma ** np.arange(len(r))))
+        return torch.as_tensor(obs[0], dtype=torch.float64), real
+
     def sample_start_states(self, num: int, generator: torch.Generator) -> Tensor:
         """``(num, S)`` start states of imagined rollouts: draws of the reset distribution
         (Algorithm 2, line 2), of which a fraction ``config.visited_starts`` are replaced by

@@ -382,6 +382,71 @@ def test_incumbent_tolerance_is_a_fraction_of_the_incumbents_imagined_return():
         tiny(keep_incumbent=False, incumbent_tolerance=0.01)
 
 
+def test_incumbent_bias_correction_adds_the_models_error_on_the_incumbents_own_episode():
+    import dataclasses
+
+    agent, engine, state, (inc, cand), rets = _two_policies_on_the_same_draws()
+    r_inc, r_cand = rets.mean(-1).tolist()
+    better, worse = (cand, inc) if r_cand > r_inc else (inc, cand)
+    gap = abs(r_cand - r_inc)
+    # the slow, obvious imagined return from the episode's start: after the check's draws
+    # (60 starts, 60 noise draws), 60 more noise draws, every particle at that start
+    s0 = torch.as_tensor(agent.world.data["obs"][-1][0])
+    agent.rollout_generator.set_state(state)
+    agent.world.sample_start_states(60, agent.rollout_generator)
+    engine.draw_noise(60, agent.rollout_generator)
+    noise = engine.draw_noise(60, agent.rollout_generator)
+    own = float(engine.evaluate(worse.reshape(1, -1), s0.expand(60, -1), noise).returns[0])
+    # (the engine passed in sets the horizon; the config's must fit the 25-step episodes)
+    agent.search.config = dataclasses.replace(
+        agent.config, incumbent_bias_correction=True, incumbent_horizon=20
+    )
+    for bias, expect in ((0.9 * gap, better), (1.1 * gap, worse)):
+        agent.rollout_generator.set_state(state)
+        chosen, scalars = agent.search.incumbent_check(
+            worse, better, engine, last_episode=(s0, own + bias)
+        )
+        assert torch.equal(chosen, expect), bias
+        assert scalars["cmaes/incumbent_bias"] == pytest.approx(bias, rel=1e-9)
+        corrected = min(r_inc, r_cand) + bias
+        assert scalars["cmaes/incumbent_return"] == pytest.approx(corrected, rel=1e-9)
+    # the real return: the episode's discounted rewards over the check's horizon
+    rew = agent.world.data["rew"][-1]
+    start, real = agent.world.last_episode_return(20)
+    assert torch.equal(start, s0)
+    assert real == pytest.approx(sum(r * agent.config.gamma**t for t, r in enumerate(rew[:20])))
+    # an episode shorter than the horizon: only where it ended at a termination that
+    # imagined particles end at too
+    assert agent.world.last_episode_return(len(rew) + 1) is None
+    world = agent.world
+    world.config = dataclasses.replace(world.config, imagined_termination=True)
+    world.terminal_fn = lambda s, a, n: torch.zeros(s.shape[:-1], dtype=torch.bool)
+    assert world.last_episode_return(len(rew) + 1) is None
+    world.terminal_fn = lambda s, a, n: torch.ones(s.shape[:-1], dtype=torch.bool)
+    assert world.last_episode_return(len(rew) + 1)[1] == pytest.approx(
+        sum(r * agent.config.gamma**t for t, r in enumerate(rew))
+    )
+    agent.rollout_generator.set_state(state)
+    _, scalars = agent.search.incumbent_check(worse, better, engine, last_episode=None)
+    assert "cmaes/incumbent_bias" not in scalars and scalars["cmaes/incumbent_bias_skipped"]
+    with pytest.raises(ValueError, match="incumbent_bias_correction applies to"):
+        tiny(keep_incumbent=False, incumbent_bias_correction=True)
+    with pytest.raises(ValueError, match="set incumbent_horizon <= 25"):
+        tiny(incumbent_horizon=30, incumbent_bias_correction=True)
+
+
+def test_incumbent_bias_correction_in_learn_is_logged_from_the_second_check_on():
+    config = tiny(
+        reward="known", features=20, eval_particles=20, incumbent_horizon=20,
+        incumbent_bias_correction=True,
+    )  # fmt: skip
+    agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0)
+    agent.learn(3)
+    assert "cmaes/incumbent_bias" not in agent.history[1]  # no check after the random episode
+    h = agent.history[2]
+    assert math.isfinite(h["cmaes/incumbent_bias"])
+
+
 def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     agent, _config, n = _judged_agent()
     still = torch.zeros(n, dtype=torch.float64)  # a = 0 everywhere
