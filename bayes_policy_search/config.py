@@ -193,7 +193,9 @@ class BPSConfig:
     incumbent_tolerance: float = 0.0
     """with ``keep_incumbent``: the candidate replaces the incumbent only if its imagined return
     beats the incumbent's by more than this fraction of the incumbent's ``|imagined return|``
-    (and by ``incumbent_margin`` standard errors). 0: any win. Not in the thesis. Why: on a
+    (and by ``incumbent_margin`` standard errors). 0: any win. Being relative to the
+    return, it depends on the reward's offset: a constant added to every reward changes what
+    it blocks (``incumbent_margin`` does not). Not in the thesis. Why: on a
     solved InvertedPendulum both policies' imagined returns sit at the maximum, and a
     candidate won by 0.0001-0.06 of 105.7 (many standard errors, since both run on the same
     draws) and then fell in the real episode (docs/findings.md)"""
