@@ -100,7 +100,8 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
         freq = m.features.scaled_frequencies().detach().numpy()  # (G, D, in)
         phase = m.features.phase.numpy()
         amp = (m.features.signal_std.detach() * math.sqrt(2.0 / m.num_features)).numpy()
-        prep.append((m, ainv, w0, freq, phase, amp, m.noise_var.detach().numpy()))
+        lin = m.linear_scale.detach().numpy() if m.linear else None  # the linear features' factor
+        prep.append((m, ainv, w0, freq, phase, amp, m.noise_var.detach().numpy(), lin))
     total = 0.0
     H = eng.horizon
     for p in range(s0.shape[0]):
@@ -126,7 +127,7 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
                 a = agent.policy(torch.as_tensor(s), e).numpy()
             x = np.concatenate([s, a])
             outs = []
-            for i, (m, _a0, _w, freq, phase, amp, nv) in enumerate(prep):
+            for i, (m, _a0, _w, freq, phase, amp, nv, lin) in enumerate(prep):
                 xi = (
                     x
                     if (i == 0 or agent.config.reward_inputs == "sa")
@@ -138,6 +139,8 @@ def reference_fitness(agent, theta: torch.Tensor, s0: torch.Tensor, noise) -> fl
                 ys = []
                 for gi in range(m.num_groups):
                     phi = amp[gi] * np.cos(freq[gi] @ xn + phase[gi])
+                    if lin is not None:
+                        phi = np.concatenate([phi, lin[gi] * xn])
                     g = ainv[gi] @ phi
                     q = max(float(phi @ g), 0.0)
                     mean = phi @ w[gi]
@@ -180,7 +183,7 @@ def history_bytes(agent, C: int, P: int, H: int, itemsize: int) -> int:
     every tracked model once (the fused kernel; the torch ops read them twice),
     ``B sum_t t sum_models G D``."""
     models = agent.world.models()
-    width = sum(m.num_groups * m.num_features for m in models)
+    width = sum(m.num_groups * m.feature_dim for m in models)
     return C * P * width * itemsize * (H * (H - 1) // 2)
 
 
@@ -351,7 +354,7 @@ def _peak_rss_of_one_generation(env_id: str, dtype: str, tracking: bool) -> tupl
     eng.evaluate(th, s0, nz)
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     models = agent.world.models()
-    width = sum(m.num_groups * m.num_features for m in models)
+    width = sum(m.num_groups * m.feature_dim for m in models)
     itemsize = torch.tensor([], dtype=getattr(torch, dtype)).element_size()
     state = C * P * H * width * itemsize if tracking else 0
     return (after - before) / 1024, state / 1e6
