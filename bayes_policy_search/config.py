@@ -208,7 +208,8 @@ class BPSConfig:
     stopped short of the horizon other than at a termination imagined particles observe. Not
     in the thesis. Why: once solved, the models underrate the policy that worked (imagined 101
     of a real 105.7 on InvertedPendulum), and a candidate they rate a little higher replaced
-    it and fell (docs/findings.md)"""
+    it and fell. Measured, no lever: on Pendulum the errors are large and it locks policies in
+    (docs/findings.md)"""
     incumbent_own_fit: bool = False
     """with ``keep_incumbent`` and the belief input on: a kept incumbent's belief input goes on
     tracking the posteriors of the fit it was chosen under (in the check's imagined rollouts
