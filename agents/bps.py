@@ -39,7 +39,12 @@ from bayes_policy_search.search import PolicySearch
 from bayes_policy_search.seeding import Seeds
 from bayes_policy_search.tasks import Task, check_task_functions, resolve_config, resolve_task
 from bayes_policy_search.user_policy import as_population_policy
-from bayes_policy_search.validation import as_device, as_int, as_observations
+from bayes_policy_search.validation import (
+    as_device,
+    as_int,
+    as_observations,
+    check_episode_limit,
+)
 from bayes_policy_search.world_model import BeliefState, WorldModel
 
 Callback = Callable[[str, dict[str, Any]], None]
@@ -104,6 +109,7 @@ class BayesPolicySearchAgent:
         self.state_dim, self.action_dim = S, A
         check_task_functions(self.task, S, A)
         self.config = c = resolve_config(config, self.task)
+        check_episode_limit(c, self.env)
         self.env = with_action_repeat(self.env, c.action_repeat)
         self.seeds, self.device = Seeds(seed), as_device(device)
         check_memory(c, S, A)

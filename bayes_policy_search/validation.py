@@ -130,3 +130,21 @@ def as_device(device: Any) -> Any:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but CUDA is not available here; use 'cpu'")
     return dev
+
+
+def check_episode_limit(config: Any, env: Any) -> None:
+    """``config.incumbent_bias_correction`` compares the incumbent's real return over the
+    check's horizon: refuse an env whose own time limit (``env.spec.max_episode_steps``, in
+    env steps) ends every episode before it, where the correction could never apply.
+    ``config.max_episode_steps`` is checked by the config itself."""
+    if not config.incumbent_bias_correction or config.max_episode_steps is not None:
+        return
+    limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+    steps = config.incumbent_horizon or config.horizon
+    if limit is not None and limit // config.action_repeat < steps:
+        raise ValueError(
+            f"incumbent_bias_correction compares the incumbent's real return over the check's "
+            f"{steps} steps, and the env's time limit ends episodes after "
+            f"{limit // config.action_repeat}: set incumbent_horizon <= "
+            f"{limit // config.action_repeat}"
+        )

@@ -433,6 +433,10 @@ def test_incumbent_bias_correction_adds_the_models_error_on_the_incumbents_own_e
         tiny(keep_incumbent=False, incumbent_bias_correction=True)
     with pytest.raises(ValueError, match="set incumbent_horizon <= 25"):
         tiny(incumbent_horizon=30, incumbent_bias_correction=True)
+    # the env's own limit (Pendulum-v1: 200 steps), where max_episode_steps is not set
+    late = tiny(max_episode_steps=None, incumbent_horizon=300, incumbent_bias_correction=True)
+    with pytest.raises(ValueError, match="env's time limit ends episodes after 200"):
+        BayesPolicySearchAgent("Pendulum-v1", late)
 
 
 def test_incumbent_bias_correction_in_learn_is_logged_from_the_second_check_on():
