@@ -184,8 +184,11 @@ class SharedEngine:
             local = self.engine.evaluate(chunks[0], start_states, noise)
         except BaseException:  # the workers' replies are read, so the pipes stay in step
             for conn in used:
-                conn.recv()
-            raise
+                try:
+                    conn.recv()
+                except (EOFError, OSError):  # a worker the same Ctrl-C/SIGTERM stopped first
+                    pass
+            raise  # what stopped this process, not a worker's EOF on the way out
         replies = self._workers._collect(used)
         reruns = [local.float64_rerun, *(r[3] for r in replies)]
         if any(reruns) and not all(reruns):  # float64 everywhere, as in one process

@@ -191,7 +191,11 @@ def make_progress(quiet: bool, t0: float, generations: int | None = None):
     return progress
 
 
-def _terminate(signum, frame):  # SIGTERM: stop like Ctrl-C; the last checkpoint stays valid
+_INTERRUPTED: list[int] = []  # the SIGINT/SIGTERM that came, in order
+
+
+def _interrupt(signum, frame):  # Ctrl-C and SIGTERM alike; the last checkpoint stays valid
+    _INTERRUPTED.append(signum)
     raise KeyboardInterrupt
 
 
@@ -276,7 +280,15 @@ def train_and_finish(agent, run_dir: Path, t0: float, quiet: bool, episodes=None
     """Learn with a checkpoint after every episode; on Ctrl-C/SIGTERM keep the last one."""
     try:
         agent.learn(episodes, checkpoint_dir=run_dir)
-    except KeyboardInterrupt:
+    except BaseException as exc:
+        # after a signal, whatever the interrupt turned into on its way out (a worker that a
+        # process-group SIGTERM stopped first, a library's own error) is the interruption too:
+        # checkpoint writes hold signals back, so the last checkpoint is whole either way
+        if not (_INTERRUPTED or isinstance(exc, KeyboardInterrupt)):
+            raise
+        if not isinstance(exc, KeyboardInterrupt):
+            text = (str(exc).splitlines() or [""])[0]
+            print(f"while stopping: {type(exc).__name__}: {text}", file=sys.stderr)
         script = Path(__file__).resolve()
         print(
             f"interrupted; continue with: {sys.executable} {script} --resume {run_dir}",
@@ -331,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
         default = min(2, os.cpu_count() or 1) if args.agent == "bps" else 1
         args.workers = int(recorded.get("workers", 1 if args.resume else default))
     torch.set_num_threads(args.threads)
-    signal.signal(signal.SIGTERM, _terminate)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _interrupt)
     t0 = time.perf_counter()
     if args.resume:
         return resume(args, t0)

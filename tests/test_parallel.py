@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from agents import BayesPolicySearchAgent
-from bayes_policy_search.parallel import RolloutWorkers, check_shareable
+from bayes_policy_search.parallel import RolloutWorkers, SharedEngine, check_shareable
 from tests.test_agent import tiny
 
 
@@ -134,3 +134,30 @@ def test_two_workers_split_a_feature_draw_ensemble():
     two = _learn("Pendulum-v1", 2, feature_draws=2)
     assert _history(two) == _history(one)
     assert torch.equal(two.policy.get_flat(), one.policy.get_flat())
+
+
+class _DeadWorker:
+    """A worker's pipe whose process a process-group SIGTERM has already stopped."""
+
+    def __init__(self):
+        self.sent = []
+
+    def send(self, message):
+        self.sent.append(message[0])
+
+    def recv(self):
+        raise EOFError
+
+
+class _InterruptedEngine:
+    def evaluate(self, thetas, start_states, noise, record=False):
+        raise KeyboardInterrupt
+
+
+def test_an_interrupt_during_a_generation_is_not_masked_by_a_stopped_worker():
+    pool = RolloutWorkers.__new__(RolloutWorkers)  # no processes: the pipe is a stand-in
+    pool._conns, pool._procs = [_DeadWorker()], []
+    shared = SharedEngine(_InterruptedEngine(), pool, "search")
+    with pytest.raises(KeyboardInterrupt):
+        shared.evaluate(torch.zeros(4, 3), torch.zeros(2, 1), None)
+    assert pool._conns[0].sent == ["evaluate"]

@@ -81,28 +81,48 @@ def test_resume_refuses_other_flags_and_files(tmp_path):
     assert "cannot resume" in _error_line(_run(["--resume", str(run)]))
 
 
-def test_two_runs_in_the_same_second_get_their_own_dirs(tmp_path):
+def _train_module():
     sys.path.insert(0, str(ROOT / "scripts"))
     try:
         import importlib
 
-        train = importlib.import_module("train")
+        return importlib.import_module("train")
     finally:
         sys.path.pop(0)
+
+
+def test_two_runs_in_the_same_second_get_their_own_dirs(tmp_path):
+    train = _train_module()
     a = train.new_run_dir(tmp_path, "Pendulum-v1__bps__0__123")
     b = train.new_run_dir(tmp_path, "Pendulum-v1__bps__0__123")
     assert a != b and a.is_dir() and b.is_dir()
 
 
-def test_sigterm_prints_a_resume_command_that_works(tmp_path):
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux's /proc; elsewhere none are seen)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+@pytest.mark.parametrize("group", [False, True], ids=["process", "process_group"])
+def test_sigterm_prints_a_resume_command_that_works(tmp_path, group):
+    """``kill PID``, and ``kill -TERM -PGID`` as a batch scheduler or ``docker stop`` sends it
+    (the rollout worker process stops too, at once)."""
     import signal
     import time
 
     proc = subprocess.Popen(
         [*TRAIN, "--episodes", "2", "--horizon", "3", "--particles", "2", "--eval-episodes", "0",
-         "--restarts", "0",
+         "--restarts", "0", "--workers", "2",
          "--cmaes.generations", "300", "--logdir", str(tmp_path), "--quiet"],
-        stderr=subprocess.PIPE, text=True,
+        stderr=subprocess.PIPE, text=True, start_new_session=group,
     )  # fmt: skip
     deadline = time.time() + 120
     while time.time() < deadline:  # wait for the checkpoint after the random episode
@@ -110,11 +130,53 @@ def test_sigterm_prints_a_resume_command_that_works(tmp_path):
         if dirs and (dirs[0] / "checkpoint.prev.pt").exists():
             break
         time.sleep(0.2)
-    proc.send_signal(signal.SIGTERM)
+    if group:  # into the search, where the rollout worker process runs
+        while time.time() < deadline and not _children(proc.pid):
+            time.sleep(0.2)
+        time.sleep(1.0)
+        os.killpg(proc.pid, signal.SIGTERM)
+    else:
+        proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130
+    assert proc.returncode == 130, err[-3000:]
     command = err.strip().splitlines()[-1].split("continue with: ")[1].split()
     resumed = subprocess.run([*command, "--quiet"], capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     (run_dir,) = list(tmp_path.iterdir())
     assert (run_dir / "agent.pt").is_file()
+
+
+class _StoppedAgent:
+    """learn() receives a SIGTERM that something on the way out turns into another error."""
+
+    def __init__(self, train, signalled: bool):
+        self.train, self.signalled = train, signalled
+
+    def learn(self, episodes, checkpoint_dir):
+        import signal
+
+        if not self.signalled:
+            raise RuntimeError("a rollout worker failed: ValueError: bad")
+        try:
+            self.train._interrupt(signal.SIGTERM, None)
+        except KeyboardInterrupt:
+            raise RuntimeError("a rollout worker process died") from None
+
+
+def test_an_interrupt_that_turns_into_another_error_still_ends_resumable(
+    tmp_path, monkeypatch, capsys
+):
+    train = _train_module()
+    monkeypatch.setattr(train, "_INTERRUPTED", [])
+    code = train.train_and_finish(_StoppedAgent(train, True), tmp_path, 0.0, quiet=True)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 130
+    assert err[0] == "while stopping: RuntimeError: a rollout worker process died"
+    assert err[-1].endswith(f"--resume {tmp_path}") and "continue with: " in err[-1]
+
+
+def test_an_error_without_an_interrupt_is_raised(tmp_path, monkeypatch):
+    train = _train_module()
+    monkeypatch.setattr(train, "_INTERRUPTED", [])
+    with pytest.raises(RuntimeError, match="a rollout worker failed"):
+        train.train_and_finish(_StoppedAgent(train, False), tmp_path, 0.0, quiet=True)
