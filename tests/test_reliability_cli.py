@@ -99,7 +99,7 @@ def test_two_runs_in_the_same_second_get_their_own_dirs(tmp_path):
 
 
 def _children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (Linux's /proc; elsewhere none are seen)."""
+    """The processes whose parent is ``pid`` (Linux's /proc)."""
     found = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
@@ -114,10 +114,14 @@ def _children(pid: int) -> list[int]:
 @pytest.mark.parametrize("group", [False, True], ids=["process", "process_group"])
 def test_sigterm_prints_a_resume_command_that_works(tmp_path, group):
     """``kill PID``, and ``kill -TERM -PGID`` as a batch scheduler or ``docker stop`` sends it
-    (the rollout worker process stops too, at once)."""
+    (the rollout worker process stops too, at once). Which process sees the signal first is a
+    race, so the group case can pass without the fix; the two tests below and
+    tests/test_parallel.py pin the mechanism deterministically."""
     import signal
     import time
 
+    if group and not Path("/proc/self/stat").is_file():
+        pytest.skip("finding the rollout worker process needs Linux's /proc")
     proc = subprocess.Popen(
         [*TRAIN, "--episodes", "2", "--horizon", "3", "--particles", "2", "--eval-episodes", "0",
          "--restarts", "0", "--workers", "2",
