@@ -110,6 +110,11 @@ class BayesPolicySearchAgent:
         check_task_functions(self.task, S, A)
         self.config = c = resolve_config(config, self.task)
         check_episode_limit(c, self.env)
+        # decisions per real episode where known: continued particles stop there
+        limits = [getattr(getattr(self.env, "spec", None), "max_episode_steps", None)]
+        limits.append(c.max_episode_steps)
+        known = [int(n) // c.action_repeat for n in limits if n is not None]
+        episode_steps = min(known) if known else None
         self.env = with_action_repeat(self.env, c.action_repeat)
         self.seeds, self.device = Seeds(seed), as_device(device)
         check_memory(c, S, A)
@@ -138,7 +143,7 @@ class BayesPolicySearchAgent:
         self.rollout_generator = self.seeds.torch("rollouts")
         self.action_rng = self.seeds.numpy("random_actions")
         self.search = PolicySearch(
-            c, self.cmaes, self.rollout_generator, self.world.sample_start_states
+            c, self.cmaes, self.rollout_generator, self.world.sample_start_states, episode_steps
         )
         self.num_episodes, self.fit_count, self.generations = 0, 0, 0
         self.history: list[dict[str, Any]] = []

@@ -89,6 +89,15 @@ class BPSConfig:
     where the model predicts that failure (docs/findings.md); visited starts put those later
     states in the fitness. States before step H are left out: reset starts already cover them,
     and those of a short failing episode are mostly unrecoverable ones"""
+    continued_starts: float = 0.0
+    """fraction of the P particles of each CMA-ES generation that continue the search's own
+    imagined episodes: they start where the previous generation's best candidate left its
+    particles after H steps, so generation after generation they score steps H..2H, 2H..3H,
+    ... up to the real episode's length (continued_starts.py). The others are drawn as
+    before. Not in the thesis, whose fitness sees H steps from reset states only: an H-step
+    fitness cannot see a failure after step H that the models predict, and a longer horizon
+    costs rollout steps; these cost one candidate's rollout per generation. Needs
+    ``fitness_draws = "generation"``"""
     features: int = 50
     """D, random features per dynamics output"""
     shared_covariance: bool = False
@@ -277,6 +286,23 @@ class BPSConfig:
             )
         if not 0.0 <= self.visited_starts <= 1.0:
             raise ValueError(f"visited_starts must be in [0, 1], received {self.visited_starts}")
+        if not 0.0 <= self.continued_starts < 1.0:
+            raise ValueError(
+                f"continued_starts must be in [0, 1), received {self.continued_starts}"
+            )
+        if self.continued_starts > 0:
+            n = self.continued_particles
+            if not 1 <= n < self.particles:
+                raise ValueError(
+                    f"continued_starts={self.continued_starts} of particles={self.particles} "
+                    f"continues {n} particles; it must be 1 to {self.particles - 1}: set it "
+                    f"near k / {self.particles} for k continued particles"
+                )
+            if self.fitness_draws != "generation":
+                raise ValueError(
+                    "continued_starts needs fitness_draws='generation' (continued particles "
+                    "start from the previous generation's rollout)"
+                )
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], received {self.gamma}")
         if self.incumbent_margin < 0:
@@ -342,6 +368,11 @@ class BPSConfig:
             raise ValueError(
                 f"hidden must be non-empty positive layer sizes, received {self.hidden}"
             )
+
+    @property
+    def continued_particles(self) -> int:
+        """How many of the P particles continue imagined episodes (``continued_starts``)."""
+        return round(self.particles * self.continued_starts)
 
     @property
     def max_decisions(self) -> int | None:

@@ -1,5 +1,6 @@
 """Policy search (Algorithm 2, line 5): CMA-ES on the imagined return of thesis eq. 3.3, with
-restarts, restart judging and the incumbent check, on rollout engines it is handed.
+restarts, restart judging, the incumbent check and continued particles, on rollout engines it
+is handed.
 
 Common random numbers: every candidate of a generation sees the same start states and noise
 (with ``config.fitness_draws = "search"``, every candidate of the whole search does).
@@ -18,6 +19,7 @@ import torch
 from torch import Tensor
 
 from bayes_policy_search.config import BPSConfig
+from bayes_policy_search.continued_starts import ContinuedStarts
 from bayes_policy_search.evaluation import Episode
 from bayes_policy_search.optim.cmaes import CMAESTrainer
 from bayes_policy_search.rollout import RolloutEngine
@@ -34,6 +36,8 @@ class PolicySearch:
         cmaes: the CMA-ES trainer (owns its RNG).
         generator: the stream of start states and rollout noise.
         sample_starts: ``(P, generator) -> (P, S)`` start states of imagined rollouts.
+        episode_steps: decisions per real episode (None: unknown), where continued particles
+            (``config.continued_starts``) stop.
     """
 
     def __init__(
@@ -42,9 +46,11 @@ class PolicySearch:
         cmaes: CMAESTrainer,
         generator: torch.Generator,
         sample_starts: StartSampler,
+        episode_steps: int | None = None,
     ) -> None:
         self.config, self.cmaes = config, cmaes
         self.generator, self.sample_starts = generator, sample_starts
+        self.episode_steps = episode_steps
 
     def run(
         self,
@@ -71,24 +77,45 @@ class PolicySearch:
                 engine.draw_noise(c.particles, self.generator),
             )
 
-        def fitness(thetas: Tensor) -> Tensor:
-            if fixed is None:
-                s0 = self.sample_starts(c.particles, self.generator)
-                noise = engine.draw_noise(c.particles, self.generator)
-            else:
-                s0, noise = fixed
-            res = engine.evaluate(thetas.to(engine.device), s0, noise)
-            reruns[0] += res.float64_rerun
-            return res.returns.to(torch.float64)
+        chains: list[ContinuedStarts] = []
+
+        def new_fitness() -> Callable[[Tensor], Tensor]:
+            """The fitness of one CMA-ES search (its own continued particles, if any)."""
+            chain = None
+            if c.continued_starts > 0:
+                chain = ContinuedStarts(
+                    c.continued_particles, c.horizon, self.episode_steps, self.generator
+                )
+                chains.append(chain)
+
+            def fitness(thetas: Tensor) -> Tensor:
+                if fixed is not None:
+                    s0, noise = fixed
+                elif chain is not None:
+                    s0 = chain.starts(self.sample_starts, c.particles)
+                    noise = engine.draw_noise(c.particles, self.generator)
+                else:
+                    s0 = self.sample_starts(c.particles, self.generator)
+                    noise = engine.draw_noise(c.particles, self.generator)
+                thetas = thetas.to(engine.device)
+                res = engine.evaluate(thetas, s0, noise)
+                reruns[0] += res.float64_rerun
+                if chain is not None:  # the best candidate again, to record where it went
+                    best = int(torch.nan_to_num(res.returns, nan=-math.inf).argmax())
+                    rec = engine.evaluate(thetas[best : best + 1], s0, noise, record=True)
+                    chain.advance(rec.states[0, :, -1].cpu(), rec.alive[0].cpu())
+                return res.returns.to(torch.float64)
+
+            return fitness
 
         start = x0.detach().cpu().numpy()
-        result = self.cmaes.optimize(fitness, start, callback=on_generation)
+        result = self.cmaes.optimize(new_fitness(), start, callback=on_generation)
         theta = torch.as_tensor(result.theta, dtype=torch.float64)
         scalars: dict[str, float] = {}
         restarts = []
         for _ in range(c.restarts):
             r = self.cmaes.optimize(
-                fitness, self.cmaes.random_start(start.shape[0]), callback=on_generation
+                new_fitness(), self.cmaes.random_start(start.shape[0]), callback=on_generation
             )
             restarts.append(torch.as_tensor(r.theta, dtype=torch.float64))
             if r.best_fitness > result.best_fitness:
@@ -111,6 +138,8 @@ class PolicySearch:
                 "cmaes/float64_reruns": float(reruns[0]),
             }
         )
+        if chains:  # imagined steps behind the warm search's continued particles at its end
+            scalars["cmaes/continued_start_steps"] = chains[0].mean_steps
         return theta, scalars
 
     def judge(self, thetas: list[Tensor], engine: RolloutEngine) -> Tensor:

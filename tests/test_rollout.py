@@ -430,6 +430,7 @@ def test_terminal_fn_ends_the_reward_of_a_particle_after_its_terminating_step():
     alive = torch.cumprod(torch.cat([torch.ones_like(term[..., :1]), ~term[..., :-1]], -1), -1)
     assert term.any() and not alive.all()
     torch.testing.assert_close(ended.rewards, free.rewards * alive)
+    assert free.alive.all() and torch.equal(ended.alive, ~term.any(-1))  # after the H steps
     disc = 0.9 ** torch.arange(8, dtype=f64)
     torch.testing.assert_close(ended.particle_returns, (ended.rewards * disc).sum(-1))
 
@@ -464,3 +465,4 @@ def test_boundary_fn_ends_a_particle_after_the_step_that_reaches_it_without_a_bo
     alive = torch.cumprod(torch.cat([torch.ones_like(hit[..., :1]), ~hit[..., :-1]], -1), -1)
     assert hit.any() and not alive.all() and alive[..., 0].all()
     torch.testing.assert_close(walled_r.rewards, free_r.rewards * alive)  # and no bonus
+    assert torch.equal(walled_r.alive, ~hit.any(-1))
