@@ -276,19 +276,50 @@ def resume(args: argparse.Namespace, t0: float) -> int:
     return train_and_finish(agent, run_dir, t0, args.quiet, episodes=args.episodes)
 
 
+def stopped(exc: BaseException) -> bool:
+    """Whether ``exc`` ends the run as an interruption (then says so if it is not the
+    KeyboardInterrupt itself). After a signal, whatever the interrupt turned into on its way out
+    (a worker that a process-group SIGTERM stopped first, a library's own error) is the
+    interruption too: checkpoint writes hold signals back, so the last checkpoint is whole."""
+    if not (_INTERRUPTED or isinstance(exc, KeyboardInterrupt)):
+        return False
+    if not isinstance(exc, KeyboardInterrupt):
+        text = (str(exc).splitlines() or [""])[0]
+        print(f"while stopping: {type(exc).__name__}: {text}", file=sys.stderr)
+    return True
+
+
+def train_ddpg_and_finish(agent, run_dir: Path, config, episodes, quiet: bool) -> int:
+    """Learn, save and reload a DDPG run; on Ctrl-C/SIGTERM exit 130 (it does not resume)."""
+    from agents.ddpg import DDPGAgent
+
+    try:
+        agent.learn(episodes=episodes)
+    except BaseException as exc:
+        if not stopped(exc):
+            raise
+        print(
+            f"interrupted; DDPG runs do not resume (its TensorBoard events so far are in "
+            f"{run_dir})",
+            file=sys.stderr,
+        )
+        return 130
+    path = run_dir / "agent.zip"
+    agent.save(path)
+    reloaded = DDPGAgent.load(path, config=config)
+    res = evaluate(reloaded, reloaded.eval_env, episodes=max(1, config.eval_episodes))
+    if not quiet:
+        print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
+    return 0
+
+
 def train_and_finish(agent, run_dir: Path, t0: float, quiet: bool, episodes=None) -> int:
     """Learn with a checkpoint after every episode; on Ctrl-C/SIGTERM keep the last one."""
     try:
         agent.learn(episodes, checkpoint_dir=run_dir)
     except BaseException as exc:
-        # after a signal, whatever the interrupt turned into on its way out (a worker that a
-        # process-group SIGTERM stopped first, a library's own error) is the interruption too:
-        # checkpoint writes hold signals back, so the last checkpoint is whole either way
-        if not (_INTERRUPTED or isinstance(exc, KeyboardInterrupt)):
+        if not stopped(exc):
             raise
-        if not isinstance(exc, KeyboardInterrupt):
-            text = (str(exc).splitlines() or [""])[0]
-            print(f"while stopping: {type(exc).__name__}: {text}", file=sys.stderr)
         script = Path(__file__).resolve()
         print(
             f"interrupted; continue with: {sys.executable} {script} --resume {run_dir}",
@@ -386,14 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.quiet:
         print(f"run dir {run_dir}", flush=True)
     if args.agent == "ddpg":
-        agent.learn(episodes=args.episodes)
-        path = run_dir / "agent.zip"
-        agent.save(path)
-        reloaded = DDPGAgent.load(path, config=config)
-        res = evaluate(reloaded, reloaded.eval_env, episodes=max(1, config.eval_episodes))
-        if not args.quiet:
-            print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
-        return 0
+        return train_ddpg_and_finish(agent, run_dir, config, args.episodes, args.quiet)
     return train_and_finish(agent, run_dir, t0, args.quiet)
 
 

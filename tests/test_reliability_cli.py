@@ -184,3 +184,22 @@ def test_an_error_without_an_interrupt_is_raised(tmp_path, monkeypatch):
     monkeypatch.setattr(train, "_INTERRUPTED", [])
     with pytest.raises(RuntimeError, match="a rollout worker failed"):
         train.train_and_finish(_StoppedAgent(train, False), tmp_path, 0.0, quiet=True)
+
+
+class _InterruptedDDPG:
+    def learn(self, episodes):
+        raise KeyboardInterrupt
+
+
+def test_an_interrupted_ddpg_run_exits_130_and_says_it_does_not_resume(
+    tmp_path, monkeypatch, capsys
+):
+    train = _train_module()
+    monkeypatch.setattr(train, "_INTERRUPTED", [])
+    code = train.train_ddpg_and_finish(_InterruptedDDPG(), tmp_path, None, 3, quiet=True)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 130 and len(err) == 1
+    assert (
+        err[0]
+        == f"interrupted; DDPG runs do not resume (its TensorBoard events so far are in {tmp_path})"
+    )
