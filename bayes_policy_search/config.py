@@ -96,7 +96,7 @@ class BPSConfig:
     ... up to the real episode's length (continued_starts.py). The others are drawn as
     before. Not in the thesis, whose fitness sees H steps from reset states only: an H-step
     fitness cannot see a failure after step H that the models predict, and a longer horizon
-    costs rollout steps; these cost one candidate's rollout per generation. Needs
+    costs rollout steps; these cost none (the engine returns every candidate's end states). Needs
     ``fitness_draws = "generation"``"""
     features: int = 50
     """D, random features per dynamics output"""
@@ -296,12 +296,13 @@ class BPSConfig:
                 raise ValueError(
                     f"continued_starts={self.continued_starts} of particles={self.particles} "
                     f"continues {n} particles; it must be 1 to {self.particles - 1}: set it "
-                    f"near k / {self.particles} for k continued particles"
+                    f"near k / {self.particles} for k continued particles, or 0 for none"
                 )
             if self.fitness_draws != "generation":
                 raise ValueError(
                     "continued_starts needs fitness_draws='generation' (continued particles "
-                    "start from the previous generation's rollout)"
+                    "start from the previous generation's rollout): set continued_starts=0 "
+                    "to draw the fitness once per search"
                 )
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], received {self.gamma}")

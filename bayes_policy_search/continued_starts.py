@@ -7,8 +7,8 @@ the 150-step maximum (docs/findings.md). A longer horizon sees it, at a cost tha
 H. Instead, a few of the P particles of each generation start where the generation before left
 the best candidate's imagined particles after its H steps, and so on, generation after
 generation: their fitness is the return over steps H..2H, 2H..3H, ... of an imagined episode
-of the search's recent policies, at no extra rollout steps beyond one candidate's per
-generation (the best's, run again to record its states). The real visited starts of
+of the search's recent policies, at no extra rollout steps: the engine returns every
+candidate's end states (``RolloutResult.end_states``). The real visited starts of
 ``visited_starts`` do the same from real episodes, which reach states a new policy will only
 visit once it has run.
 

@@ -112,5 +112,7 @@ class EnsembleEngine:
             states=gather("states"),
             actions=gather("actions"),
             rewards=gather("rewards"),
+            end_states=gather("end_states"),
+            alive=gather("alive"),
             float64_rerun=parts[0].float64_rerun,
         )

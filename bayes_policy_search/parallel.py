@@ -54,7 +54,12 @@ def _worker_main(conn: Any, threads: int) -> None:  # pragma: no cover - runs in
                 conn.send(("ok",))
             elif kind == "evaluate":
                 res = engines[msg[1]].evaluate(msg[2], msg[3], msg[4])
-                conn.send(("ok", res.returns, res.particle_returns, res.float64_rerun))
+                conn.send(
+                    (
+                        "ok", res.returns, res.particle_returns, res.float64_rerun,
+                        res.end_states, res.alive,
+                    )
+                )  # fmt: skip
         except Exception as exc:  # reported to the caller, one line
             text = (str(exc).splitlines() or [""])[0]
             conn.send(("error", f"{type(exc).__name__}: {text}"))
@@ -200,5 +205,7 @@ class SharedEngine:
             torch.cat([local.returns, *(r[1] for r in replies)]),
             torch.cat([local.particle_returns, *(r[2] for r in replies)]),
         )
+        result.end_states = torch.cat([local.end_states, *(r[4] for r in replies)])
+        result.alive = torch.cat([local.alive, *(r[5] for r in replies)])
         result.float64_rerun = any(reruns)
         return result

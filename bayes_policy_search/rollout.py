@@ -44,6 +44,7 @@ class RolloutResult:
     states: Tensor | None = None  # (C, P, H + 1, S) when record=True
     actions: Tensor | None = None  # (C, P, H, A)
     rewards: Tensor | None = None  # (C, P, H)
+    end_states: Tensor | None = None  # (C, P, S) the states after the H steps
     alive: Tensor | None = None  # (C, P) bool: not ended (termination, boundary) after H steps
     float64_rerun: bool = False  # the float32 history was not trusted: computed in float64
 
@@ -335,12 +336,13 @@ class RolloutEngine:
             s = s_next
         per_particle = total.reshape(C, P)
         result = RolloutResult(per_particle.mean(-1), per_particle)
+        result.end_states = s.reshape(C, P, -1)  # where continued particles go on from
+        ended = torch.zeros(B, dtype=torch.bool, device=self.device)
+        result.alive = (ended if alive is None else alive <= 0).logical_not().reshape(C, P)
         if record:
             result.states = torch.stack(states, 2)
             result.actions = torch.stack(actions, 2)
             result.rewards = torch.stack(rewards, 2)
-            ended = torch.zeros(B, dtype=torch.bool, device=self.device)
-            result.alive = (ended if alive is None else alive <= 0).logical_not().reshape(C, P)
         tracked = beliefs if inputs is beliefs else beliefs + inputs
         return result, all(b.float32_trusted for b in tracked)
 

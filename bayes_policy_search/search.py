@@ -100,10 +100,9 @@ class PolicySearch:
                 thetas = thetas.to(engine.device)
                 res = engine.evaluate(thetas, s0, noise)
                 reruns[0] += res.float64_rerun
-                if chain is not None:  # the best candidate again, to record where it went
+                if chain is not None:  # the best candidate's particles go on from here
                     best = int(torch.nan_to_num(res.returns, nan=-math.inf).argmax())
-                    rec = engine.evaluate(thetas[best : best + 1], s0, noise, record=True)
-                    chain.advance(rec.states[0, :, -1].cpu(), rec.alive[0].cpu())
+                    chain.advance(res.end_states[best].cpu(), res.alive[best].cpu())
                 return res.returns.to(torch.float64)
 
             return fitness

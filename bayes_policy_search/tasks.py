@@ -277,6 +277,12 @@ THESIS_TASKS: dict[str, Task] = {
                 # stays fell from 4 to 0 of 10 (docs/findings.md; mountaincar_restarts_1,
                 # invertedpendulum_restarts_1)
                 "restarts": 1,
+                # 8 of the 30 particles go on where the previous generation's best left its
+                # particles, so the fitness sees the steps past H = 35 where the models predict
+                # failures: reach by 3 / stays through 10 on 13/10 of 20 seeds against 5/3
+                # (docs/findings.md; pendulum_continued_starts*). The other tasks keep 0: on
+                # InvertedPendulum it changed no count (invertedpendulum_continued_starts)
+                "continued_starts": 0.25,
             },
         ),
         Task(

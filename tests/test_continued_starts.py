@@ -87,29 +87,30 @@ def test_starts_puts_fresh_draws_first_and_continued_states_last():
 
 class _ShiftEngine:
     """Each candidate moves every particle by its first two weights; the fitness rewards
-    ending near (3, 3). Records each generation's starts and the recorded reruns."""
+    ending near (3, 3). Records each generation's starts, best candidate and end states."""
 
     device = torch.device("cpu")
 
     def __init__(self) -> None:
         self.starts: list[torch.Tensor] = []
         self.best: list[torch.Tensor] = []  # each generation's best candidate
-        self.records: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self.ends: list[torch.Tensor] = []  # the best candidate's end states
 
     def draw_noise(self, P, generator):
         return torch.zeros(P, dtype=f64)
 
     def evaluate(self, thetas, s0, noise, record=False):
+        assert not record  # the end states come with every evaluation
         end = s0.unsqueeze(0) + thetas[:, None, :2]  # (C, P, 2)
         particle = -((end - 3.0) ** 2).sum(-1)
-        if record:
-            self.records.append((thetas.clone(), end[0].clone()))
-            states = torch.stack([s0.unsqueeze(0).expand_as(end), end], 2)
-            alive = torch.ones(end.shape[:2], dtype=torch.bool)
-            return SimpleNamespace(states=states, alive=alive, float64_rerun=0)
+        best = particle.mean(-1).argmax()
         self.starts.append(s0.clone())
-        self.best.append(thetas[particle.mean(-1).argmax()].clone())
-        return SimpleNamespace(returns=particle.mean(-1), float64_rerun=0)
+        self.best.append(thetas[best].clone())
+        self.ends.append(end[best].clone())
+        alive = torch.ones(end.shape[:2], dtype=torch.bool)
+        return SimpleNamespace(
+            returns=particle.mean(-1), end_states=end, alive=alive, float64_rerun=0
+        )
 
 
 def test_search_continues_the_best_candidates_particles_into_the_next_generation():
@@ -122,14 +123,12 @@ def test_search_continues_the_best_candidates_particles_into_the_next_generation
     )
     engine = _ShiftEngine()
     _, scalars = search.run(torch.zeros(2, dtype=f64), engine, engine, check_incumbent=False)
-    assert len(engine.starts) == 4 and len(engine.records) == 4  # one rerun per generation
+    assert len(engine.starts) == 4  # one evaluation per generation, no reruns
     assert (engine.starts[0] == -1).all()  # nothing to continue yet
     for g in range(1, 4):
-        thetas, end = engine.records[g - 1]
-        assert torch.equal(thetas[0], engine.best[g - 1])  # the rerun is the best candidate
         continued = engine.starts[g][3:]  # P - 2 fresh draws first
         assert (engine.starts[g][:3] == -1).all()
-        assert all(row in end.tolist() for row in continued.tolist())
+        assert all(row in engine.ends[g - 1].tolist() for row in continued.tolist())
     assert scalars["cmaes/continued_start_steps"] == 4 * 3  # 4 generations of 3 steps behind
 
 

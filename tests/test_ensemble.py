@@ -65,6 +65,8 @@ def test_particle_p_runs_on_draw_p_mod_E(track):
         ref = engines[p % E].evaluate(thetas, s0[p : p + 1], one, record=True)
         torch.testing.assert_close(res.particle_returns[:, p], ref.particle_returns[:, 0])
         torch.testing.assert_close(res.states[:, p], ref.states[:, 0])
+        torch.testing.assert_close(res.end_states[:, p], ref.end_states[:, 0])
+        assert torch.equal(res.alive[:, p], ref.alive[:, 0])
     torch.testing.assert_close(res.returns, res.particle_returns.mean(-1))
     # the draws differ, so the dealing matters: another draw gives another return
     other = engines[1].evaluate(

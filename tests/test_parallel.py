@@ -58,6 +58,8 @@ def test_shared_engine_splits_any_population_in_order():
             torch.testing.assert_close(
                 got.particle_returns, want.particle_returns, rtol=1e-12, atol=1e-12
             )
+            torch.testing.assert_close(got.end_states, want.end_states, rtol=1e-12, atol=1e-12)
+            assert torch.equal(got.alive, want.alive)
         assert shared.horizon == 6 and shared.draw_noise is not None  # the rest is the engine's
         with pytest.raises(ValueError, match="thetas must be"):  # as in one process
             shared.evaluate(torch.zeros(4, 3, dtype=torch.float64), starts, noise)

@@ -123,7 +123,7 @@ def test_sigterm_prints_a_resume_command_that_works(tmp_path, group):
     if group and not Path("/proc/self/stat").is_file():
         pytest.skip("finding the rollout worker process needs Linux's /proc")
     proc = subprocess.Popen(
-        [*TRAIN, "--episodes", "2", "--horizon", "3", "--particles", "2", "--eval-episodes", "0",
+        [*TRAIN, "--episodes", "2", "--horizon", "3", "--particles", "3", "--eval-episodes", "0",
          "--restarts", "0", "--workers", "2",
          "--cmaes.generations", "300", "--logdir", str(tmp_path), "--quiet"],
         stderr=subprocess.PIPE, text=True, start_new_session=group,

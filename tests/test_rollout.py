@@ -431,6 +431,8 @@ def test_terminal_fn_ends_the_reward_of_a_particle_after_its_terminating_step():
     assert term.any() and not alive.all()
     torch.testing.assert_close(ended.rewards, free.rewards * alive)
     assert free.alive.all() and torch.equal(ended.alive, ~term.any(-1))  # after the H steps
+    for res in (free, ended):  # every evaluation returns where its particles ended
+        assert torch.equal(res.end_states, res.states[:, :, -1])
     disc = 0.9 ** torch.arange(8, dtype=f64)
     torch.testing.assert_close(ended.particle_returns, (ended.rewards * disc).sum(-1))
 
