@@ -8,6 +8,7 @@
     python scripts/bench.py evaluation --threads 1   # evaluation episodes, lockstep vs not
     python scripts/bench.py pilco --threads 1        # PILCO's exact GP: time against data size
     python scripts/bench.py workers --threads 1      # a generation over 2 processes vs 1
+    python scripts/bench.py quickstart --repeats 3   # the README's quickstart, wall seconds
     python scripts/bench.py report                   # BENCHMARKS.md from results/bench/*.md
 
 ``generation`` times the fitness of one CMA-ES population on models fitted to one random
@@ -641,7 +642,45 @@ SECTIONS = [
     ("scaling", "Time against C x P, H and D (docs/scaling.png)", "scaling --threads 1"),
     ("workers", "One generation split over two processes", "workers --threads 1"),
     ("pilco", "PILCO: GP fit and policy objective against the data size", "pilco --threads 1"),
+    ("quickstart", "The README's quickstart, wall time", "quickstart --repeats 3"),
 ]
+
+
+def bench_quickstart(args: argparse.Namespace) -> None:
+    """The README's quickstart (``scripts/train.py --env Pendulum-v1``, its default threads and
+    workers, console progress off) as the user runs it, in a fresh process each time: wall
+    seconds from launch to exit, the checkpoint reload and its evaluation included. Beside it
+    the same run with continued particles off, interleaved, to show what they cost. "final
+    eval": the reloaded agent's evaluation mean return, one per repeat (seed 0 each time)."""
+    import json
+    import subprocess
+    import tempfile
+
+    train = Path(__file__).resolve().parent / "train.py"
+    variants = [("today's defaults", []), ("--continued-starts 0", ["--continued-starts", "0"])]
+    times: dict[str, list[float]] = {name: [] for name, _ in variants}
+    finals: dict[str, list[float]] = {name: [] for name, _ in variants}
+    for _ in range(args.repeats):  # interleaved, so that a slow spell of the machine hits both
+        for name, flags in variants:
+            with tempfile.TemporaryDirectory() as logdir:
+                cmd = [sys.executable, str(train), "--env", "Pendulum-v1", "--quiet"]
+                t0 = time.perf_counter()
+                subprocess.run([*cmd, "--logdir", logdir, *flags], check=True)
+                times[name].append(time.perf_counter() - t0)
+                (run,) = Path(logdir).iterdir()
+                summary = json.loads((run / "summary.json").read_text())
+                finals[name].append(summary["reloaded_eval_mean_return"])
+    base = statistics.median(times[variants[0][0]])
+    print("| run | repeats | median wall s | min s | max s | ratio to defaults | final eval |")
+    print("|---|---|---|---|---|---|---|")
+    for name, _ in variants:
+        t = times[name]
+        med = statistics.median(t)
+        evals = ", ".join(f"{v:.0f}" for v in finals[name])
+        print(
+            f"| {name} | {len(t)} | {med:.1f} | {min(t):.1f} | {max(t):.1f} | "
+            f"{med / base:.2f}x | {evals} |"
+        )
 
 
 def write_report(bench_dir: Path, out: Path) -> None:
@@ -685,6 +724,7 @@ def main() -> int:
             "evaluation",
             "pilco",
             "workers",
+            "quickstart",
         ],
     )
     p.add_argument("--threads", type=int, default=1)
@@ -707,6 +747,7 @@ def main() -> int:
         "evaluation": bench_evaluation,
         "pilco": bench_pilco,
         "workers": bench_workers,
+        "quickstart": bench_quickstart,
     }[args.what](args)
     return 0
 
