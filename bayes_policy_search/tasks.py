@@ -280,8 +280,9 @@ THESIS_TASKS: dict[str, Task] = {
                 # 8 of the 30 particles go on where the previous generation's best left its
                 # particles, so the fitness sees the steps past H = 35 where the models predict
                 # failures: reach by 3 / stays through 10 on 13/10 of 20 seeds against 5/3
-                # (docs/findings.md; pendulum_continued_starts*). The other tasks keep 0: on
-                # InvertedPendulum it changed no count (invertedpendulum_continued_starts)
+                # (docs/findings.md; pendulum_continued_starts*). MountainCar shares it; the
+                # PyBullet tasks keep 0: on InvertedPendulum it changed no count
+                # (invertedpendulum_continued_starts), the double pendulum is not measured
                 "continued_starts": 0.25,
             },
         ),
@@ -308,6 +309,11 @@ THESIS_TASKS: dict[str, Task] = {
                 # mountaincar_terminal_reward, mountaincar_hand_set_prior)
                 "imagined_termination": True,
                 "terminal_reward_scale": 100.0,
+                # Pendulum's continued particles (2 of 7): a search whose policies reach the
+                # goal only after H = 120 steps sees it: 20/20 seeds reach 90 by episode 2
+                # against 18/20 without (seeds 0 and 19 did nothing through 8 and 6 episodes;
+                # docs/findings.md; mountaincar_continued_starts*, *_no_continued_starts*)
+                "continued_starts": 0.25,
             },
         ),
         # The env pays +1 per step; cos(pole angle) is the thesis's shaping (4.2).
