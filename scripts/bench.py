@@ -35,6 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bayes_policy_search.models import BLRRegressor, blr
 
+DEFAULT_ENVS = ["Pendulum-v1", "MountainCarContinuous-v0"]
+
 
 def median_time(fn, repeats: int, warmup: int = 2) -> float:
     for _ in range(warmup):
@@ -647,15 +649,18 @@ SECTIONS = [
 
 
 def bench_quickstart(args: argparse.Namespace) -> None:
-    """The README's quickstart (``scripts/train.py --env Pendulum-v1``, its default threads and
-    workers, console progress off) as the user runs it, in a fresh process each time: wall
-    seconds from launch to exit, the checkpoint reload and its evaluation included. Beside it
-    the same run with continued particles off, interleaved, to show what they cost. "final
-    eval": the reloaded agent's evaluation mean return, one per repeat (seed 0 each time)."""
+    """The README's quickstart (``scripts/train.py --env Pendulum-v1``, its default workers,
+    ``--threads`` as given here, console progress off) as the user runs it, in a fresh
+    process each time: wall seconds from launch to exit, the checkpoint reload and its
+    evaluation included. Beside it the same run with continued particles off, interleaved, to
+    show what they cost. "final eval": the reloaded agent's evaluation mean return, one per
+    repeat (seed 0 each time)."""
     import json
     import subprocess
     import tempfile
 
+    if args.envs != DEFAULT_ENVS:
+        raise SystemExit("bench.py quickstart: drop --envs; the quickstart is Pendulum-v1's")
     train = Path(__file__).resolve().parent / "train.py"
     variants = [("today's defaults", []), ("--continued-starts 0", ["--continued-starts", "0"])]
     times: dict[str, list[float]] = {name: [] for name, _ in variants}
@@ -664,6 +669,7 @@ def bench_quickstart(args: argparse.Namespace) -> None:
         for name, flags in variants:
             with tempfile.TemporaryDirectory() as logdir:
                 cmd = [sys.executable, str(train), "--env", "Pendulum-v1", "--quiet"]
+                cmd += ["--threads", str(args.threads)]  # train.py's default, 1, unless given
                 t0 = time.perf_counter()
                 subprocess.run([*cmd, "--logdir", logdir, *flags], check=True)
                 times[name].append(time.perf_counter() - t0)
@@ -729,7 +735,7 @@ def main() -> int:
     )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeats", type=int, default=7)
-    p.add_argument("--envs", nargs="+", default=["Pendulum-v1", "MountainCarContinuous-v0"])
+    p.add_argument("--envs", nargs="+", default=DEFAULT_ENVS)
     p.add_argument("--reference-candidates", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="processes, for 'workers'")
     args = p.parse_args()
