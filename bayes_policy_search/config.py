@@ -172,6 +172,15 @@ class BPSConfig:
     can pay), updated by the rewards of the real terminal steps (their residuals from the step
     model, conjugate Gaussian); each particle draws its own ``b``.
     None: no terminal bonus (the thesis). Not in the thesis"""
+    reward_optimism: float = 0.0
+    """beta >= 0: with the learned reward, every imagined reward ``r`` gets ``beta`` epistemic
+    standard deviations of the particle's reward model added, capped at the largest reward
+    seen in the real data (a bonus never lowers ``r``, and never lifts it past that cap):
+    ``r + max(0, min(beta sd, r_seen - r))``. Where the data have not been, the fitted reward
+    model is often confident of the wrong value (Pendulum after a random episode at the
+    bottom: the upright predicted at about -8 per step, the env pays 0), and the expected
+    return of thesis eq. 3.3 gives no reason to go and see; the bonus makes unvisited states
+    as good as their upper band, up to the best reward seen. 0: off (the thesis)"""
     belief_tracking: bool = True
     """update each particle's posterior at every imagined step (thesis eq. 3.3)"""
     belief_input: bool = True
@@ -353,6 +362,11 @@ class BPSConfig:
         if self.terminal_reward_scale is not None and self.terminal_reward_scale <= 0:
             raise ValueError(
                 f"terminal_reward_scale must be > 0 or None, received {self.terminal_reward_scale}"
+            )
+        if self.reward_optimism < 0:
+            raise ValueError(
+                f"reward_optimism must be >= 0 (epistemic standard deviations), received "
+                f"{self.reward_optimism}"
             )
         if self.noise_std_floor <= 0:
             raise ValueError(f"noise_std_floor must be > 0, received {self.noise_std_floor}")

@@ -13,13 +13,14 @@ draws (per step, group, particle), so that fitness differences come from the pol
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from bayes_policy_search.belief import TrackedPosterior, resolve_kernel
+from bayes_policy_search.belief import Prediction, TrackedPosterior, resolve_kernel
 from bayes_policy_search.belief_embedding import BeliefEmbedding
 from bayes_policy_search.models.regressor import BLRRegressor
 from bayes_policy_search.policy import PopulationPolicy
@@ -75,6 +76,10 @@ class RolloutEngine:
         terminal_bonus: with ``terminal_fn``, ``(mean, variance)`` of a reward paid on the
             step that ends a particle, each particle drawing its own (``BPSConfig.
             terminal_reward_scale``; not in the thesis). None: none.
+        reward_optimism: with a learned reward, ``(beta, cap)``: each imagined reward ``r``
+            becomes ``r + max(0, min(beta sd, cap - r))``, ``sd`` the particle's epistemic
+            standard deviation of that reward under its own posterior (``BPSConfig.
+            reward_optimism``; not in the thesis). None: none.
         dtype: of the belief histories (see
             :class:`~bayes_policy_search.belief.TrackedPosterior`); float32 is faster (see
             BENCHMARKS.md). Features, states, means, variances and returns are float64 either way.
@@ -106,6 +111,7 @@ class RolloutEngine:
         terminal_fn: RewardFn | None = None,
         boundary_fn: RewardFn | None = None,
         terminal_bonus: tuple[float, float] | None = None,
+        reward_optimism: tuple[float, float] | None = None,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
         kernel: str = "auto",
@@ -156,6 +162,17 @@ class RolloutEngine:
                 f"{terminal_bonus} with terminal_fn {terminal_fn}"
             )
         self.terminal_bonus = terminal_bonus
+        if reward_optimism is not None:
+            beta, cap = (float(v) for v in reward_optimism)
+            if reward_model is None or not (beta >= 0 and math.isfinite(beta)):
+                raise ValueError(
+                    "reward_optimism needs a learned reward_model and (beta >= 0, cap), "
+                    f"received {reward_optimism} with reward_model {reward_model}"
+                )
+            if not math.isfinite(cap):
+                raise ValueError(f"reward_optimism: cap must be finite, received {cap}")
+            reward_optimism = (beta, cap)
+        self.reward_optimism = reward_optimism
         if input_models is not None:
             _check_input_models(input_models, dynamics, reward_model, embedding)
         self.input_models = None if input_models is None else list(input_models)
@@ -309,6 +326,8 @@ class RolloutEngine:
                 y_r = rew.sample(pred_r, rew_eps[t]) if self.sample_reward else pred_r.mean
                 rew.observe(pred_r, y_r)
                 r = self.reward_model.outputs(xr, self.reward_model.ungrouped(y_r)).squeeze(-1)
+                if self.reward_optimism is not None:
+                    r = r + self._optimism(rew, pred_r, r)
             else:
                 r = self.reward_fn(s, a, s_next)
                 if not torch.isfinite(r).all():
@@ -345,6 +364,17 @@ class RolloutEngine:
             result.rewards = torch.stack(rewards, 2)
         tracked = beliefs if inputs is beliefs else beliefs + inputs
         return result, all(b.float32_trusted for b in tracked)
+
+    def _optimism(self, rew: TrackedPosterior, pred: Prediction, r: Tensor) -> Tensor:
+        """The optimistic bonus ``max(0, min(beta sd, cap - r))`` of rewards ``r (B,)``:
+        ``sd`` is the epistemic standard deviation ``sqrt(noise_var quad)`` of each particle's
+        reward under its own posterior, in raw units. The one home of
+        ``BPSConfig.reward_optimism``; the posterior still observes the reward drawn without
+        it, so the bonus never feeds back into the belief."""
+        beta, cap = self.reward_optimism
+        var = rew.noise_var[:, None] * pred.quad  # (1, B) normalised units
+        sd = var.sqrt().squeeze(0) * self.reward_model.y_std.to(var)
+        return torch.minimum(beta * sd, cap - r).clamp_min(0.0)
 
     def _observe_inputs(self, inputs: list[TrackedPosterior], x: Tensor, s_next: Tensor) -> None:
         """BayesUpdate of the input models' posteriors with the imagined transition

@@ -465,6 +465,12 @@ def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
             "terminal_reward_scale is a prior of the learned reward at imagined terminations: "
             "it needs reward='learned' and imagined_termination=True (or drop it)"
         )
+    if config.reward_optimism > 0 and reward != "learned":
+        raise ValueError(
+            f"reward_optimism={config.reward_optimism} is a bonus on the learned reward's "
+            "uncertainty, and the reward here is known: set reward_optimism=0 or "
+            "reward='learned'"
+        )
     boundary = config.imagined_boundary
     if boundary is None:
         boundary = task.boundary_fn is not None

@@ -123,6 +123,9 @@ class WorldModel:
         scale = c.terminal_reward_scale
         # (mean, variance) of the terminal bonus: its prior until terminal steps are seen
         self.terminal_bonus = None if scale is None else (float(scale), float(scale) ** 2)
+        # the largest reward the learned reward model was fitted on: the cap of
+        # config.reward_optimism (None until a fit)
+        self.reward_seen_max: float | None = None
 
     # ------------------------------------------------------------------ models and data
     def models(self) -> list[BLRRegressor]:
@@ -312,6 +315,7 @@ class WorldModel:
                     self.reward_model = self._make_reward_model(None)
                     fit = self.reward_model.fit(xr, y, iterations=c.fit_iterations)
             out["model/reward_fit_nll"] = fit.nll_per_point
+            self.reward_seen_max = float(y.max())
             reward_data = (xr, y)
             if c.reward_prior is not None:
                 out["model/reward_prior_rejected"] = float(self.prior_rejected)
@@ -386,10 +390,19 @@ class WorldModel:
             state_high=self.state_high,
             terminal_fn=self.terminal_fn if c.imagined_termination else None,
             boundary_fn=self.boundary_fn if c.imagined_boundary else None,
-            terminal_bonus=self.terminal_bonus,
+            terminal_bonus=self.terminal_bonus, reward_optimism=self._reward_optimism(reward_model),
             dtype=torch.float64 if c.rollout_dtype == "float64" else torch.float32, device=device,
             input_models=input_models,
         )  # fmt: skip
+
+    def _reward_optimism(self, reward_model: BLRRegressor | None) -> tuple[float, float] | None:
+        """``(beta, cap)`` of ``config.reward_optimism`` for an engine on ``reward_model``."""
+        beta = self.config.reward_optimism
+        if beta == 0 or reward_model is None:
+            return None
+        if self.reward_seen_max is None:
+            raise RuntimeError("reward_optimism caps at the rewards seen: call fit() first")
+        return beta, self.reward_seen_max
 
     def search_engines(
         self, policy: PopulationPolicy, device: Any = "cpu"
@@ -529,6 +542,7 @@ class WorldModel:
             "step_env_steps": [torch.as_tensor(a) for a in self.step_env_steps],
             "fitted": self.fitted,
             "terminal_bonus": self.terminal_bonus,
+            "reward_seen_max": self.reward_seen_max,
             "variance_scale": dict(self.variance_scale),
             "fit_episodes": self.fit_episodes,
             "draws": [
@@ -561,6 +575,8 @@ class WorldModel:
         self.fit_episodes = int(state.get("fit_episodes", len(self.data["obs"])))
         if state.get("terminal_bonus") is not None:
             self.terminal_bonus = tuple(float(v) for v in state["terminal_bonus"])
+        seen = state.get("reward_seen_max")  # none in checkpoints from before reward_optimism
+        self.reward_seen_max = None if seen is None else float(seen)
         self.policy_models = None
         self.policy_prior_rejected = bool(state.get("policy_prior_rejected", False))
         saved_models = state.get("policy_models")  # none before config.incumbent_own_fit

@@ -39,8 +39,10 @@ def _policy(belief_dim, seed=0):
     )
 
 
-def _reference(dyn, rew, policy, emb, theta, s0, noise, H, gamma, track):
-    """A slow, obvious rollout: one particle at a time, Cholesky posteriors via blr.update."""
+def _reference(dyn, rew, policy, emb, theta, s0, noise, H, gamma, track, optimism=None):
+    """A slow, obvious rollout: one particle at a time, Cholesky posteriors via blr.update.
+    ``optimism = (beta, cap)``: each reward ``r`` plus ``max(0, min(beta sd, cap - r))``, sd
+    the epistemic sd of the particle's reward posterior (BPSConfig.reward_optimism)."""
     policy = _policy(policy.belief_dim)
     policy.set_flat(theta)
     out = []
@@ -78,6 +80,11 @@ def _reference(dyn, rew, policy, emb, theta, s0, noise, H, gamma, track):
             y_r = mean_r[:, 0] + var_r.sqrt() * noise.reward[t, :, p]
             new_posts.append(blr.update(posts[1], phi_r, y_r) if track else posts[1])
             r = rew.outputs(x, rew.ungrouped(y_r))[0]
+            if optimism is not None:
+                beta, cap = optimism
+                _, var_epi = blr.predict(posts[1], phi_r.unsqueeze(-2), include_noise=False)
+                sd = float(var_epi.detach().sqrt()) * float(rew.y_std)
+                r = r + max(0.0, min(beta * sd, cap - float(r)))
             ret = ret + gamma**t * r
             posts = new_posts
             s = s_next
@@ -109,6 +116,53 @@ def test_batched_engine_equals_per_particle_loop(track, belief_input, shared, li
     for c in range(C):
         ref = _reference(dyn, rew, policy, emb, thetas[c], s0, noise, H, 0.9, track)
         torch.testing.assert_close(res.returns[c], ref, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("kernel", ["fused", "torch"])
+@pytest.mark.parametrize("track", [True, False])
+def test_reward_optimism_equals_per_particle_loop(track, kernel):
+    """BPSConfig.reward_optimism: the engine's optimistic rewards against the slow loop, with
+    a cap that binds for some particles and steps and not for others."""
+    dyn, rew = _fitted_models()
+    policy = _policy(3)
+    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5))
+    H, P, C = 6, 4, 3
+    gen = torch.Generator().manual_seed(1)
+    thetas = torch.randn(C, policy.num_params, generator=gen, dtype=f64)
+    s0 = 2.0 * torch.randn(P, S, generator=gen, dtype=f64)  # off the data: a larger sd
+    kw = {"horizon": H, "gamma": 0.9, "reward_model": rew, "embedding": emb}
+    plain = RolloutEngine(dyn, policy, track_belief=track, kernel=kernel, **kw)
+    noise = plain.draw_noise(P, gen)
+    base = plain.evaluate(thetas, s0, noise, record=True)
+    cap = float(base.rewards.median())
+    eng = RolloutEngine(
+        dyn, policy, track_belief=track, kernel=kernel, reward_optimism=(2.0, cap), **kw
+    )
+    res = eng.evaluate(thetas, s0, noise, record=True)
+    for c in range(C):
+        ref = _reference(dyn, rew, policy, emb, thetas[c], s0, noise, H, 0.9, track, (2.0, cap))
+        torch.testing.assert_close(res.returns[c], ref, rtol=1e-10, atol=1e-10)
+    # the bonus never changes the imagined states (the posteriors observe the drawn reward),
+    # never lowers a reward, lifts none past the cap, and does lift some
+    torch.testing.assert_close(res.states, base.states, rtol=0, atol=0)
+    bonus = res.rewards - base.rewards
+    assert bool((bonus >= 0).all())
+    assert bool((res.rewards <= torch.clamp(base.rewards, min=cap) + 1e-12).all())
+    assert bool((bonus > 1e-6).any()) and bool((bonus == 0).any())
+
+
+def test_reward_optimism_rejects_a_known_reward_and_bad_values():
+    dyn, rew = _fitted_models()
+    policy = _policy(0)
+    known = lambda s, a, s2: -(s**2).sum(-1)  # noqa: E731
+    with pytest.raises(ValueError, match="reward_optimism needs a learned reward_model"):
+        RolloutEngine(dyn, policy, horizon=2, gamma=0.9, reward_fn=known, reward_optimism=(1, 0))
+    with pytest.raises(ValueError, match="reward_optimism needs"):
+        RolloutEngine(dyn, policy, horizon=2, gamma=0.9, reward_model=rew, reward_optimism=(-1, 0))
+    with pytest.raises(ValueError, match="cap must be finite"):
+        RolloutEngine(
+            dyn, policy, horizon=2, gamma=0.9, reward_model=rew, reward_optimism=(1, float("nan"))
+        )
 
 
 def test_tracking_off_equals_fixed_posterior_predictions():
