@@ -20,9 +20,10 @@ models are wrong where it goes, and no search on them can find it.
 
     python scripts/diagnose.py RUN/agent.pt --episode-ends 6
 
-shows how each real episode in the checkpoint ended: its length and its last 6 transitions
-(observation after the step, and the action). Where the episodes of a balance task end with
-the cart at the end of its rail, the wall, not the pole's control, ended them.
+shows how each real episode in the checkpoint ended: its length, the largest reward it was
+paid (how far towards the goal its data reach) and its last 6 transitions (observation after
+the step, and the action). Where the episodes of a balance task end with the cart at the end
+of its rail, the wall, not the pole's control, ended them.
 """
 
 from __future__ import annotations
@@ -115,10 +116,13 @@ def episode_ends(agent: BayesPolicySearchAgent, k: int) -> list[tuple[int, int, 
         raise SystemExit(f"diagnose: --episode-ends must be >= 1, received {k}")
     data, rows = agent.world.data, []
     print(f"{agent.task.env_id}: the last {k} steps of each of {agent.num_episodes} real episodes")
-    for i, (nxt, act) in enumerate(zip(data["next"], data["act"]), start=1):
+    for i, (nxt, act, rew) in enumerate(zip(data["next"], data["act"], data["rew"]), start=1):
         last = np.concatenate([nxt[-k:], act[-k:]], -1)
         kind = "random" if i <= agent.config.random_episodes else "policy"
-        print(f"episode {i} ({kind}), {len(nxt)} steps; rows: s' then a")
+        print(
+            f"episode {i} ({kind}), {len(nxt)} steps, largest reward {float(np.max(rew)):.2f}; "
+            "rows: s' then a"
+        )
         for j, row in enumerate(last, start=len(nxt) - len(last)):
             print(f"  step {j}: " + " ".join(f"{v:+.3f}" for v in row))
         rows.append((i, len(nxt), last))

@@ -234,6 +234,8 @@ def test_diagnose_episode_ends_shows_the_last_steps_of_every_real_episode(capsys
     out = capsys.readouterr().out
     assert "episode 1 (random)" in out and "episode 2 (policy)" in out
     data = agent.world.data
+    for rew in data["rew"]:
+        assert f"steps, largest reward {float(np.max(rew)):.2f};" in out
     for k, ((i, steps, last), nxt, act) in enumerate(zip(rows, data["next"], data["act"]), 1):
         assert i == k
         assert steps == len(nxt) and last.shape == (3, 4)
