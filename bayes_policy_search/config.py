@@ -180,7 +180,10 @@ class BPSConfig:
     model is often confident of the wrong value (Pendulum after a random episode at the
     bottom: the upright predicted at about -8 per step, the env pays 0), and the expected
     return of thesis eq. 3.3 gives no reason to go and see; the bonus makes unvisited states
-    as good as their upper band, up to the best reward seen. 0: off (the thesis)"""
+    as good as their upper band, up to the best reward seen. Every imagined return the agent
+    computes includes it (the fitness, the restart and incumbent judges, the dashboards'
+    ``rollout/imagined_return_H``); ``scripts/diagnose.py`` reports the models' own, without
+    it. 0: off (the thesis)"""
     belief_tracking: bool = True
     """update each particle's posterior at every imagined step (thesis eq. 3.3)"""
     belief_input: bool = True

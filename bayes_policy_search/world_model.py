@@ -359,13 +359,15 @@ class WorldModel:
         horizon: int,
         device: torch.device,
         input_models: list[BLRRegressor] | None = None,
+        optimistic: bool = True,
     ) -> RolloutEngine | EnsembleEngine:
         """The batched rollout engine (thesis eq. 3.3) on the fitted models; with
         ``config.feature_draws`` > 1, an :class:`EnsembleEngine` over the draws. With
         ``input_models``, the policy's belief input tracks those models' posteriors
-        (:class:`RolloutEngine`)."""
+        (:class:`RolloutEngine`). ``optimistic=False`` leaves out ``config.reward_optimism``'s
+        bonus: the models' own prediction of a return, for diagnostics."""
         engines = [
-            self._engine(dyn, rew, policy, horizon, device, input_models)
+            self._engine(dyn, rew, policy, horizon, device, input_models, optimistic)
             for dyn, rew in [(self.dynamics, self.reward_model), *self.draws]
         ]
         if len(engines) != self.config.feature_draws:
@@ -380,8 +382,10 @@ class WorldModel:
         horizon: int,
         device: torch.device,
         input_models: list[BLRRegressor] | None = None,
+        optimistic: bool = True,
     ) -> RolloutEngine:
         c = self.config
+        optimism = self._reward_optimism(reward_model) if optimistic else None
         return RolloutEngine(
             dynamics, policy, horizon=horizon, gamma=c.gamma, reward_model=reward_model,
             reward_fn=self.reward_fn if reward_model is None else None,
@@ -390,7 +394,7 @@ class WorldModel:
             state_high=self.state_high,
             terminal_fn=self.terminal_fn if c.imagined_termination else None,
             boundary_fn=self.boundary_fn if c.imagined_boundary else None,
-            terminal_bonus=self.terminal_bonus, reward_optimism=self._reward_optimism(reward_model),
+            terminal_bonus=self.terminal_bonus, reward_optimism=optimism,
             dtype=torch.float64 if c.rollout_dtype == "float64" else torch.float32, device=device,
             input_models=input_models,
         )  # fmt: skip

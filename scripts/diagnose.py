@@ -4,7 +4,8 @@
 
 For each evaluation seed it reports the real return of the whole episode, the real return of
 its first H steps, and the imagined returns (mean over particles) from the same start state of
-the same policy under the fitted models, over H steps and over the whole episode length. If
+the same policy under the fitted models (without ``reward_optimism``'s bonus: the models' own
+prediction), over H steps and over the whole episode length. If
 the imagined whole-episode return is as bad as the real one, the policy is short-sighted (it
 was optimised over H steps only); if it is good while the real one is bad, the model is wrong
 where the policy goes; if imagined and real agree over H but the episode still fails, the
@@ -68,7 +69,9 @@ def main() -> int:
     c = agent.config
     # the policy's belief input reads the fit it was chosen under (config.incumbent_own_fit)
     inputs = agent.world.policy_models
-    engine_h = agent.world.rollout_engine(agent.policy, c.horizon, agent.device, inputs)
+    engine_h = agent.world.rollout_engine(
+        agent.policy, c.horizon, agent.device, inputs, optimistic=False
+    )
     print(
         f"{agent.task.env_id}, after {agent.num_episodes} episodes, H={c.horizon}, gamma={c.gamma}"
     )
@@ -89,7 +92,9 @@ def main() -> int:
         im_h = float(
             engine_h.evaluate(theta, s0, engine_h.draw_noise(args.particles, gen)).returns[0]
         )
-        engine_t = agent.world.rollout_engine(agent.policy, T, agent.device, inputs)
+        engine_t = agent.world.rollout_engine(
+            agent.policy, T, agent.device, inputs, optimistic=False
+        )
         im_t = float(
             engine_t.evaluate(theta, s0, engine_t.draw_noise(args.particles, gen)).returns[0]
         )
@@ -168,7 +173,7 @@ def judge_other_policy(
     for i in range(args.episodes):
         seed = EVAL_SEED_OFFSET + i
         ep = run_episode(other.env, other, seed=seed, max_steps=other.config.max_decisions)
-        engine = agent.world.rollout_engine(other.policy, ep.steps, agent.device)
+        engine = agent.world.rollout_engine(other.policy, ep.steps, agent.device, optimistic=False)
         s0 = torch.as_tensor(ep.observations[:1]).expand(args.particles, -1)
         noise = engine.draw_noise(args.particles, gen)
         imagined = float(engine.evaluate(theta, s0, noise).returns[0])

@@ -24,6 +24,8 @@ def test_cap_is_the_largest_reward_fitted_and_every_engine_gets_it(tmp_path):
     agent.save(tmp_path / "agent.pt")
     loaded = BayesPolicySearchAgent.load(tmp_path / "agent.pt")
     assert loaded.world.reward_seen_max == world.reward_seen_max
+    plain = world.rollout_engine(agent.policy, 5, torch.device("cpu"), optimistic=False)
+    assert plain.reward_optimism is None  # the models' own prediction, for diagnostics
     off = BayesPolicySearchAgent("Pendulum-v1", tiny(), seed=0).learn()
     assert off.world.search_engines(off.policy)[0].reward_optimism is None
 
