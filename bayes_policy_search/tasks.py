@@ -465,6 +465,16 @@ def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
             "terminal_reward_scale is a prior of the learned reward at imagined terminations: "
             "it needs reward='learned' and imagined_termination=True (or drop it)"
         )
+    # settings of the learned reward model that a known reward would silently leave unused
+    for name, given in (
+        ("reward_linear_features", config.reward_linear_features),
+        ("reward_prior", config.reward_prior is not None),
+    ):
+        if given and reward != "learned":
+            raise ValueError(
+                f"{name} is a setting of the learned reward model, and the reward here is "
+                f"known: drop {name} or set reward='learned'"
+            )
     if config.reward_optimism > 0 and reward != "learned":
         raise ValueError(
             f"reward_optimism={config.reward_optimism} is a bonus on the learned reward's "

@@ -1,6 +1,6 @@
 """The optimistic reward bonus (BPSConfig.reward_optimism): its cap, the engines it reaches,
-checkpoints, and its config rules. The rollout equation itself is tested against the slow
-per-particle loop in tests/test_rollout.py."""
+checkpoints, and its config rules, with those of the other learned-reward settings. The
+rollout equation itself is tested against the slow per-particle loop in tests/test_rollout.py."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import torch
 
 from agents import BayesPolicySearchAgent
 from bayes_policy_search import thesis_config
+from bayes_policy_search.envs.rewards import pendulum_reward
 from bayes_policy_search.evaluation import Episode
 from tests.test_agent import tiny
 
@@ -61,6 +62,27 @@ def test_mountaincar_cap_leaves_out_the_terminal_steps():
     assert int(ends.sum()) == 1
     assert world.reward_seen_max == pytest.approx(float(rew[~ends].max()), rel=0, abs=0)
     assert world.reward_seen_max < 1
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"reward_linear_features": True}, {"reward_prior": {}}],
+    ids=["reward_linear_features", "reward_prior"],
+)
+def test_learned_reward_settings_with_a_known_reward_are_an_error(kwargs):
+    """A setting of the learned reward model is never silently dropped for a known reward,
+    whether the config asks for it or a user's reward_fn makes it known ("auto")."""
+    name = next(iter(kwargs))
+    config = thesis_config("Pendulum-v1", reward="known", **kwargs)
+    with pytest.raises(ValueError, match=f"{name} is a setting of the learned reward") as e:
+        BayesPolicySearchAgent("Pendulum-v1", config)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match=f"{name} is a setting of the learned reward"):
+        BayesPolicySearchAgent(
+            "Pendulum-v1", thesis_config("Pendulum-v1", **kwargs), reward_fn=pendulum_reward
+        )
+    # with the learned reward both are used, not refused
+    BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", reward="learned", **kwargs))
 
 
 @pytest.mark.parametrize(
