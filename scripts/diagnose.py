@@ -192,11 +192,11 @@ def judge_other_policy(
         row = (seed, ep.total_return, imagined, dyn_rmse, z, rew_rmse, rew_bias)
         rows.append(row)
         print(
-            f"| {seed} | {row[1]:.1f} | {row[2]:.1f} | {row[3]:.4f} | {row[4]:.1f} | "
-            f"{row[5]:.2f} | {row[6]:.2f} |"
+            f"| {seed} | {row[1]:.1f} | {row[2]:.1f} | {row[3]:.3g} | {row[4]:.1f} | "
+            f"{row[5]:.3g} | {row[6]:.3g} |"
         )
     m = np.array([r[1:] for r in rows]).mean(0)
-    print(f"| mean | {m[0]:.1f} | {m[1]:.1f} | {m[2]:.4f} | {m[3]:.1f} | {m[4]:.2f} | {m[5]:.2f} |")
+    print(f"| mean | {m[0]:.1f} | {m[1]:.1f} | {m[2]:.3g} | {m[3]:.1f} | {m[4]:.3g} | {m[5]:.3g} |")
     print(f"(imagined returns discounted by gamma = {agent.config.gamma}; real ones are not)")
     return rows
 
