@@ -98,6 +98,15 @@ class BPSConfig:
     fitness cannot see a failure after step H that the models predict, and a longer horizon
     costs rollout steps; these cost none (the engine returns every candidate's end states). Needs
     ``fitness_draws = "generation"``"""
+    continued_weights: Literal["equal", "discount"] = "equal"
+    """with ``continued_starts``: how a continued particle's H-step return counts in the
+    fitness. "equal": as a fresh particle's. "discount": weighted by gamma**t, t the imagined
+    steps behind its start, as steps t..t+H count in the episode's discounted return (the
+    fitness is then the weighted mean over particles; its ranking of a generation is that of
+    the weighted sum). Not in the thesis. Why: with equal weights a particle 750 imagined steps
+    into an episode of the early models counts as much as the first H steps from a reset
+    (InvertedPendulum: continued particles won 4 seeds by episode 3 and lost 4;
+    docs/findings.md)"""
     features: int = 50
     """D, random features per dynamics output"""
     shared_covariance: bool = False
@@ -316,6 +325,12 @@ class BPSConfig:
                     "start from the previous generation's rollout): set continued_starts=0 "
                     "to draw the fitness once per search"
                 )
+        if self.continued_weights != "equal" and self.continued_starts == 0:
+            raise ValueError(
+                f"continued_weights={self.continued_weights!r} weights continued particles, "
+                f"which continued_starts=0 turns off: set continued_starts > 0 or drop "
+                f"continued_weights"
+            )
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], received {self.gamma}")
         if self.incumbent_margin < 0:

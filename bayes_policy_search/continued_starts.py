@@ -75,6 +75,17 @@ class ContinuedStarts:
         self.states = end_states[index].detach().to(torch.float64).clone()
         self.steps = steps[index]
 
+    def weights(self, P: int, gamma: float) -> Tensor:
+        """``(P,)`` fitness weights of the particles of the last :meth:`starts`, for
+        ``continued_weights = "discount"``: 1 for a fresh particle, ``gamma**t`` for a
+        continued one ``t`` imagined steps into its episode (its H steps are steps t..t+H of
+        the episode's discounted return)."""
+        w = torch.ones(P, dtype=torch.float64)
+        k = len(self.steps) if self.states is not None else 0
+        if k:
+            w[P - k :] = gamma ** self.steps.double()
+        return w
+
     @property
     def mean_steps(self) -> float:
         """Mean imagined steps behind the continued particles' starts (0 with none)."""

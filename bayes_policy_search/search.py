@@ -97,13 +97,20 @@ class PolicySearch:
                 else:
                     s0 = self.sample_starts(c.particles, self.generator)
                     noise = engine.draw_noise(c.particles, self.generator)
+                weights = None
+                if chain is not None and c.continued_weights == "discount":
+                    weights = chain.weights(c.particles, c.gamma)  # before advance moves on
                 thetas = thetas.to(engine.device)
                 res = engine.evaluate(thetas, s0, noise)
                 reruns[0] += res.float64_rerun
+                returns = res.returns.to(torch.float64)
+                if weights is not None:
+                    w = weights.to(res.particle_returns.device)
+                    returns = (res.particle_returns.to(torch.float64) * w).sum(-1) / w.sum()
                 if chain is not None:  # the best candidate's particles go on from here
-                    best = int(torch.nan_to_num(res.returns, nan=-math.inf).argmax())
+                    best = int(torch.nan_to_num(returns, nan=-math.inf).argmax())
                     chain.advance(res.end_states[best].cpu(), res.alive[best].cpu())
-                return res.returns.to(torch.float64)
+                return returns
 
             return fitness
 

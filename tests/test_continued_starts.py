@@ -148,3 +148,72 @@ def test_continued_starts_config_errors():
 def test_the_agent_tells_the_search_the_real_episode_length(overrides, steps):
     agent = BayesPolicySearchAgent("Pendulum-v1", BPSConfig(continued_starts=0.1, **overrides))
     assert agent.search.episode_steps == steps
+
+
+def test_discount_weights_are_gamma_to_the_steps_behind_each_continued_start():
+    chain = ContinuedStarts(2, 5, None, torch.Generator().manual_seed(0))
+    assert torch.equal(chain.weights(4, 0.9), torch.ones(4, dtype=f64))  # nothing continued yet
+    chain.starts(_fresh, 4)
+    end = torch.arange(8, dtype=f64).reshape(4, 2)
+    chain.advance(end, torch.ones(4, dtype=torch.bool))
+    chain.advance(torch.cat([end[:2], end[2:] + 100]), torch.ones(4, dtype=torch.bool))
+    expected = [1.0, 1.0] + [0.9 ** int(t) for t in chain.steps]  # fresh first, then continued
+    assert chain.steps.tolist() == [10, 10]
+    assert chain.weights(4, 0.9).tolist() == pytest.approx(expected)
+
+
+class _RecordingTrainer:
+    """Calls the fitness on the same candidates ``generations`` times; records what it got."""
+
+    def __init__(self, thetas: torch.Tensor, generations: int) -> None:
+        self.thetas, self.generations, self.seen = thetas, generations, []
+
+    def optimize(self, fitness_fn, x0, callback=None):
+        for _ in range(self.generations):
+            self.seen.append(fitness_fn(self.thetas.clone()))
+        best = int(self.seen[-1].argmax())
+        history = [{"mean": float(self.seen[-1].mean()), "sigma": 1.0, "n_nonfinite": 0}]
+        return SimpleNamespace(
+            theta=self.thetas[best].numpy(), best_fitness=float(self.seen[-1][best]),
+            history=history,
+        )  # fmt: skip
+
+
+class _ParticleEngine(_ShiftEngine):
+    """_ShiftEngine whose particles' returns differ, so the weights change the fitness."""
+
+    def evaluate(self, thetas, s0, noise, record=False):
+        res = super().evaluate(thetas, s0, noise, record)
+        end = s0.unsqueeze(0) + thetas[:, None, :2]
+        res.particle_returns = -((end - 3.0) ** 2).sum(-1)
+        return res
+
+
+@pytest.mark.parametrize("weights", ["equal", "discount"])
+def test_the_fitness_weights_continued_particles_by_the_discount_of_their_start(weights):
+    config = BPSConfig(
+        particles=5, continued_starts=0.4, horizon=3, restarts=0, keep_incumbent=False,
+        gamma=0.9, continued_weights=weights,
+    )  # fmt: skip
+    thetas = torch.tensor([[1.0, 0.5], [2.0, 2.0], [0.0, 3.0]], dtype=f64)
+    trainer = _RecordingTrainer(thetas, 3)
+    search = PolicySearch(config, trainer, torch.Generator().manual_seed(1), _fresh, 100)
+    engine = _ParticleEngine()
+    search.run(torch.zeros(2, dtype=f64), engine, engine, check_incumbent=False)
+    for g, seen in enumerate(trainer.seen):  # slow and obvious: particle by particle
+        s0 = engine.starts[g]
+        steps = [0, 0, 0, 3 * g, 3 * g] if g else [0] * 5  # 3 fresh, then 2 continued
+        expected = []
+        for theta in thetas:
+            total = weight_sum = 0.0
+            for p in range(len(s0)):
+                r = -float(((s0[p] + theta[:2] - 3.0) ** 2).sum())
+                w = 0.9 ** steps[p] if weights == "discount" else 1.0
+                total, weight_sum = total + w * r, weight_sum + w
+            expected.append(total / weight_sum)
+        assert seen.tolist() == pytest.approx(expected)
+
+
+def test_continued_weights_needs_continued_particles():
+    with pytest.raises(ValueError, match="continued_starts=0 turns off"):
+        BPSConfig(continued_weights="discount")
