@@ -5,6 +5,7 @@
     python scripts/bench.py memory                   # peak memory of one generation
     python scripts/bench.py scaling --threads 1      # time vs C x P, H, D; docs/scaling.png
     python scripts/bench.py breakdown --threads 1    # where a generation spends its time
+    python scripts/bench.py reward --threads 1       # the learned reward's cost against the known
     python scripts/bench.py evaluation --threads 1   # evaluation episodes, lockstep vs not
     python scripts/bench.py pilco --threads 1        # PILCO's exact GP: time against data size
     python scripts/bench.py workers --threads 1      # a generation over 2 processes vs 1
@@ -21,7 +22,10 @@ script prints the largest fitness difference between them.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import math
+import os
 import platform
 import statistics
 import sys
@@ -526,6 +530,68 @@ def bench_breakdown(args: argparse.Namespace) -> None:
             print(f"| {k} | {1e3 * v / args.repeats:.0f} | {100 * v / total:.0f}% |")
 
 
+@contextlib.contextmanager
+def c_stdout_to_stderr():
+    """PyBullet's C code prints (``argv[0]=``) to file descriptor 1, into the table on stdout;
+    this sends descriptor 1 to stderr meanwhile."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def bench_reward(args: argparse.Namespace) -> None:
+    """What the learned reward costs against the task's known one in one CMA-ES generation of
+    the fitness (belief tracking on: with the learned reward every particle also tracks the
+    reward model's posterior), for each env of ``--envs`` at its thesis settings, on models
+    fitted to the first random episode (the same seed, so the same episode, for both); the two
+    are timed in turn, so that a slow spell of the machine hits both. The models' fit is not
+    timed here: a refit warm-starts from the last hyperparameters, so repeated fits time
+    nothing a run does."""
+    from agents.bps import BayesPolicySearchAgent
+    from bayes_policy_search import kernels, thesis_config
+
+    kernels.warm_up()
+    print("| env | C x P x H | reward | reward features | generation ms | ratio to known |")
+    print("|---|---|---|---|---|---|")
+    for env_id in args.envs:
+        runs, configs = {}, {}
+        for reward in ("known", "learned"):
+            overrides: dict = {"episodes": 1, "eval_episodes": 0, "reward": reward}
+            if reward == "known" and thesis_config(env_id).terminal_reward_scale is not None:
+                overrides["terminal_reward_scale"] = None  # a prior of the learned reward only
+            cfg = configs[reward] = thesis_config(env_id, **overrides)
+            with c_stdout_to_stderr():
+                agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
+            agent.world.fit()
+            eng = agent.world.rollout_engine(agent.policy, cfg.horizon, agent.device)
+            gen = torch.Generator().manual_seed(1)
+            n = agent.policy.num_params
+            th = torch.randn(cfg.cmaes.popsize, n, generator=gen, dtype=torch.float64)
+            s0 = agent.world.sample_start_states(cfg.particles, agent.rollout_generator)
+            runs[reward] = functools.partial(eng.evaluate, th, s0, eng.draw_noise(len(s0), gen))
+        times: dict[str, list[float]] = {reward: [] for reward in runs}
+        for i in range(2 + args.repeats):  # two warm-up rounds, then interleaved
+            for reward, run in runs.items():
+                t0 = time.perf_counter()
+                run()
+                if i >= 2:
+                    times[reward].append(time.perf_counter() - t0)
+        known_ms = 1e3 * statistics.median(times["known"])
+        for reward, cfg in configs.items():
+            ms = 1e3 * statistics.median(times[reward])
+            features = cfg.reward_features if reward == "learned" else "-"
+            shape = f"{cfg.cmaes.popsize} x {cfg.particles} x {cfg.horizon}"
+            print(
+                f"| {env_id} | {shape} | {reward} | {features} | {ms:.1f} | {ms / known_ms:.2f}x |"
+            )
+
+
 def bench_evaluation(args: argparse.Namespace) -> None:
     """The harness's 10 evaluation episodes (after every real episode), one after another vs
     in lockstep, for an agent fitted on one random episode (its random initial policy)."""
@@ -635,6 +701,12 @@ SECTIONS = [
         "generation --threads 2",
     ),
     ("breakdown", "Where a generation spends its time", "breakdown --threads 1"),
+    (
+        "reward",
+        "The learned reward against the known one: one generation",
+        "reward --threads 1 --envs Pendulum-v1 MountainCarContinuous-v0 "
+        "InvertedPendulumBulletEnv-v0",
+    ),
     ("memory", "Peak memory of one generation", "memory"),
     (
         "evaluation",
@@ -726,6 +798,7 @@ def main() -> int:
             "generation",
             "scaling",
             "breakdown",
+            "reward",
             "memory",
             "evaluation",
             "pilco",
@@ -749,6 +822,7 @@ def main() -> int:
         "generation": bench_generation,
         "scaling": bench_scaling,
         "breakdown": bench_breakdown,
+        "reward": bench_reward,
         "memory": bench_memory,
         "evaluation": bench_evaluation,
         "pilco": bench_pilco,
