@@ -104,9 +104,9 @@ class BPSConfig:
     steps behind its start, as steps t..t+H count in the episode's discounted return (the
     fitness is then the weighted mean over particles; its ranking of a generation is that of
     the weighted sum). Not in the thesis. Why: with equal weights a particle 750 imagined steps
-    into an episode of the early models counts as much as the first H steps from a reset
-    (InvertedPendulum: continued particles won 4 seeds by episode 3 and lost 4;
-    docs/findings.md)"""
+    into an episode of the early models counts as much as the first H steps from a reset.
+    Measured no lever on InvertedPendulum or Pendulum, so off on every task (docs/findings.md;
+    invertedpendulum_continued_discount, pendulum_continued_discount_seeds_20_39)"""
     features: int = 50
     """D, random features per dynamics output"""
     shared_covariance: bool = False
