@@ -280,9 +280,9 @@ THESIS_TASKS: dict[str, Task] = {
                 # 8 of the 30 particles go on where the previous generation's best left its
                 # particles, so the fitness sees the steps past H = 35 where the models predict
                 # failures: reach by 3 / stays through 10 on 13/10 of 20 seeds against 5/3
-                # (docs/findings.md; pendulum_continued_starts*). MountainCar shares it; the
-                # PyBullet tasks keep 0: on InvertedPendulum it changed no count
-                # (invertedpendulum_continued_starts), the double pendulum is not measured
+                # (docs/findings.md; pendulum_continued_starts*). MountainCar and
+                # InvertedPendulum share it (the latter with a check over its episode); the
+                # double pendulum keeps 0: not measured there
                 "continued_starts": 0.25,
             },
         ),
@@ -332,8 +332,16 @@ THESIS_TASKS: dict[str, Task] = {
             # both sit at the maximum and tiny wins replaced working policies (evaluations
             # below 950 after the first reach: 12 of 77 against 25 of 77, seeds 0-15; stays
             # 8 of 16 against 5). The double pendulum keeps 0: not measured there
-            # (docs/findings.md; invertedpendulum_tolerance, _tolerance_seeds_10_15)
-            settings=_BULLET | {"incumbent_tolerance": 0.001},
+            # (docs/findings.md; invertedpendulum_tolerance, _tolerance_seeds_10_15).
+            # Pendulum's continued particles (2 of 7), and the incumbent check over the
+            # episode's 1000 steps, as Pendulum's over its 200: with the 150-step check the
+            # two policies tie at the maximum whatever happens after step 150. Together: stays
+            # through 8 on 13/20 seeds against 10/20, evaluations below 950 after the first
+            # reach 2 of 98 against 12 of 94; reach by 3 on 14/20 against 13/20
+            # (invertedpendulum_continued_check_1000 against today's defaults before it and
+            # invertedpendulum_continued_starts, whose 150-step check gave 13/20 and 9/20)
+            settings=_BULLET
+            | {"incumbent_tolerance": 0.001, "continued_starts": 0.25, "incumbent_horizon": 1000},
         ),
         # The reward is a function of the pre-step state only (see envs/rewards.py).
         Task(
