@@ -339,7 +339,8 @@ THESIS_TASKS: dict[str, Task] = {
             # through 8 on 13/20 seeds against 10/20, evaluations below 950 after the first
             # reach 2 of 98 against 12 of 94; reach by 3 on 14/20 against 13/20
             # (invertedpendulum_continued_check_1000 against today's defaults before it and
-            # invertedpendulum_continued_starts, whose 150-step check gave 13/20 and 9/20)
+            # invertedpendulum_continued_starts, whose 150-step check gave 13/20 and 9/20);
+            # the check alone changed no count (invertedpendulum_check_1000_seeds_10_19)
             settings=_BULLET
             | {"incumbent_tolerance": 0.001, "continued_starts": 0.25, "incumbent_horizon": 1000},
         ),
