@@ -37,7 +37,15 @@ from bayes_policy_search.policy import MLPPolicy, PopulationPolicy
 from bayes_policy_search.resources import check_memory
 from bayes_policy_search.search import PolicySearch
 from bayes_policy_search.seeding import Seeds
-from bayes_policy_search.tasks import Task, check_task_functions, resolve_config, resolve_task
+from bayes_policy_search.tasks import (
+    Task,
+    check_task_functions,
+    episode_decisions,
+    resolve_config,
+    resolve_episode_horizon,
+    resolve_task,
+    time_limit_of,
+)
 from bayes_policy_search.user_policy import as_population_policy
 from bayes_policy_search.validation import (
     as_device,
@@ -108,13 +116,11 @@ class BayesPolicySearchAgent:
         S, A = check_env_spaces(self.env)
         self.state_dim, self.action_dim = S, A
         check_task_functions(self.task, S, A)
-        self.config = c = resolve_config(config, self.task)
+        limit = time_limit_of(self.env)
+        self.config = c = resolve_episode_horizon(resolve_config(config, self.task), limit)
         check_episode_limit(c, self.env)
         # decisions per real episode where known: continued particles stop there
-        limits = [getattr(getattr(self.env, "spec", None), "max_episode_steps", None)]
-        limits.append(c.max_episode_steps)
-        known = [int(n) // c.action_repeat for n in limits if n is not None]
-        episode_steps = min(known) if known else None
+        episode_steps = episode_decisions(c, limit)
         self.env = with_action_repeat(self.env, c.action_repeat)
         self.seeds, self.device = Seeds(seed), as_device(device)
         check_memory(c, S, A)

@@ -63,12 +63,16 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
             from bayes_policy_search import thesis_config
         except ImportError:
             from bayes_policy_search.config import thesis_config
+        from bayes_policy_search.tasks import resolve_episode_horizon
+
         base = thesis_config(spec.env)
         cls: Any = type(base)  # BPSConfig
         merged = merge_overrides(base.to_dict(), spec.overrides, cls, where)
         merged["episodes"] = spec.episodes
         try:
             config = cls.from_dict(merged)
+            # "episode" made the number the agent will run, so that the row records it
+            config = resolve_episode_horizon(config, _time_limit(spec.env))
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: {one_line(e)}") from None
         resolved = config.to_dict()
@@ -96,6 +100,15 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
             raise ValueError(f"{where}: {one_line(e)}") from None
         resolved = dataclasses.asdict(config)
     return config, canonical(resolved)
+
+
+def _time_limit(env_id: str) -> int | None:
+    """The registered time limit of ``env_id`` in env steps (None: none)."""
+    import gymnasium
+
+    from bayes_policy_search.envs.registry import resolve_id
+
+    return gymnasium.spec(resolve_id(env_id)).max_episode_steps
 
 
 # ------------------------------------------------------------- agent "regression" (model checks)

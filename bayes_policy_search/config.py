@@ -246,10 +246,13 @@ class BPSConfig:
     and in real episodes), so that a kept policy behaves as when it was chosen; a newly chosen
     policy's tracks the current fit. Off: every policy's input tracks the current fit, and a
     refit changes what a kept policy does (docs/findings.md). Not in the thesis"""
-    incumbent_horizon: int | None = None
+    incumbent_horizon: int | Literal["episode"] | None = None
     """imagined steps of the incumbent check (None: ``horizon``). Longer than H, it judges the
-    two policies on more of the episode than the fitness sees (Pendulum: 200, its episode);
-    steps of the agent, as ``horizon``"""
+    two policies on more of the episode than the fitness sees; steps of the agent, as
+    ``horizon``. "episode": the agent's decisions per real episode (the env's time limit or
+    ``max_episode_steps``, the smaller, over ``action_repeat``; Pendulum's 200,
+    InvertedPendulum's 1000), resolved to that number when the agent is built, so that the
+    check covers the episode under any ``action_repeat``; an env with neither limit is refused"""
     restarts: int = 0
     """extra CMA-ES searches per epoch, each from fresh N(0, 1) weights (CMAESTrainer.
     random_start), besides the one warm-started from the previous policy; the searches'
@@ -288,7 +291,7 @@ class BPSConfig:
         }  # fmt: skip
         for name, low in lows.items():
             value = getattr(self, name)
-            if value is not None and value < low:
+            if value is not None and value != "episode" and value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, received {value}")
         for name in ("particles", "eval_particles"):
             if getattr(self, name) < self.feature_draws:
@@ -355,6 +358,8 @@ class BPSConfig:
                 f"drop {name} or set keep_incumbent=True"
             )
         check_steps = self.incumbent_horizon or self.horizon
+        if check_steps == "episode":
+            check_steps = self.max_decisions or 0  # the env's own limit: checked by the agent
         if self.incumbent_bias_correction and (self.max_decisions or check_steps) < check_steps:
             raise ValueError(
                 f"incumbent_bias_correction compares the incumbent's real return over the "

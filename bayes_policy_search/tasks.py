@@ -40,10 +40,13 @@ __all__ = [
     "THESIS_TASKS",
     "Task",
     "check_task_functions",
+    "episode_decisions",
     "get_task",
     "resolve_config",
+    "resolve_episode_horizon",
     "resolve_task",
     "thesis_config",
+    "time_limit_of",
 ]
 
 
@@ -271,7 +274,7 @@ THESIS_TASKS: dict[str, Task] = {
                 # per output was no better at 2.6x the time (pendulum_features_200)
                 "features": 50,
                 "reward_features": 150,
-                "incumbent_horizon": 200,  # the episode length: the check sees past H
+                "incumbent_horizon": "episode",  # its 200 steps: the check sees past H
                 # a second search from fresh weights per epoch; the other tasks keep 0: on
                 # MountainCar it changed no count at 1.9x the time, on InvertedPendulum the
                 # stays fell from 4 to 0 of 10 (docs/findings.md; mountaincar_restarts_1,
@@ -334,15 +337,20 @@ THESIS_TASKS: dict[str, Task] = {
             # 8 of 16 against 5). The double pendulum keeps 0: not measured there
             # (docs/findings.md; invertedpendulum_tolerance, _tolerance_seeds_10_15).
             # Pendulum's continued particles (2 of 7), and the incumbent check over the
-            # episode's 1000 steps, as Pendulum's over its 200: with the 150-step check the
-            # two policies tie at the maximum whatever happens after step 150. Together: stays
-            # through 8 on 13/20 seeds against 10/20, evaluations below 950 after the first
-            # reach 2 of 98 against 12 of 94; reach by 3 on 14/20 against 13/20
+            # episode ("episode": its 1000 steps), as Pendulum's over its 200: with the
+            # 150-step check the two policies tie at the maximum whatever happens after step
+            # 150. Together: stays through 8 on 13/20 seeds against 10/20, evaluations below
+            # 950 after the first reach 2 of 98 against 12 of 94; reach by 3 on 14/20 against
+            # 13/20
             # (invertedpendulum_continued_check_1000 against today's defaults before it and
             # invertedpendulum_continued_starts, whose 150-step check gave 13/20 and 9/20);
             # the check alone changed no count (invertedpendulum_check_1000_seeds_10_19)
             settings=_BULLET
-            | {"incumbent_tolerance": 0.001, "continued_starts": 0.25, "incumbent_horizon": 1000},
+            | {
+                "incumbent_tolerance": 0.001,
+                "continued_starts": 0.25,
+                "incumbent_horizon": "episode",
+            },
         ),
         # The reward is a function of the pre-step state only (see envs/rewards.py).
         Task(
@@ -391,6 +399,35 @@ def get_task(env_id: str, **make_kwargs: Any) -> Task:
         )
     base = THESIS_TASKS.get(name) or Task(name)
     return dataclasses.replace(base, make_kwargs=dict(make_kwargs)) if make_kwargs else base
+
+
+def episode_decisions(config: BPSConfig, time_limit: int | None) -> int | None:
+    """The agent's decisions per real episode where known: the smaller of the env's time
+    limit (``time_limit``, env steps, e.g. ``env.spec.max_episode_steps``) and
+    ``config.max_episode_steps``, over ``config.action_repeat``; None: neither is known."""
+    known = [int(n) for n in (time_limit, config.max_episode_steps) if n is not None]
+    return min(known) // config.action_repeat if known else None
+
+
+def resolve_episode_horizon(config: BPSConfig, time_limit: int | None) -> BPSConfig:
+    """``config`` with ``incumbent_horizon="episode"`` made the episode's decisions
+    (:func:`episode_decisions`); unchanged otherwise. An episode of unknown length is an
+    error."""
+    if config.incumbent_horizon != "episode":
+        return config
+    steps = episode_decisions(config, time_limit)
+    if steps is None:
+        raise ValueError(
+            "incumbent_horizon='episode' needs the episode's length, and the env has no time "
+            "limit: set max_episode_steps, or incumbent_horizon to a number of steps"
+        )
+    return config.replace(incumbent_horizon=steps)
+
+
+def time_limit_of(env: Any) -> int | None:
+    """The env's own time limit in env steps (``env.spec.max_episode_steps``; None: none)."""
+    limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+    return None if limit is None else int(limit)
 
 
 def thesis_config(env_id: str, **overrides: Any) -> BPSConfig:

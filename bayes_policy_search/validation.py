@@ -51,6 +51,15 @@ def _coerce(name: str, value: Any, annotation: str) -> Any:
             return None
         parts = [p for p in parts if p != "None"]
     kind = parts[0] if len(parts) == 1 else annotation
+    if len(parts) == 2 and parts[0] == "int" and parts[1].startswith("Literal"):
+        choices = typing.get_args(eval(parts[1], {"Literal": typing.Literal}))
+        if value in choices and isinstance(value, str):
+            return value
+        if isinstance(value, str):
+            raise ValueError(
+                f"{name} must be an integer or one of {list(choices)}, received {value!r}"
+            )
+        return as_int(name, value)
     if kind == "int":
         return as_int(name, value)
     if kind == "float":

@@ -79,6 +79,11 @@ class WorldModel:
         state_low: Tensor | None = None,
         state_high: Tensor | None = None,
     ) -> None:
+        if config.incumbent_horizon == "episode":
+            raise ValueError(
+                "WorldModel needs incumbent_horizon as a number of steps: resolve 'episode' "
+                "with tasks.resolve_episode_horizon(config, time_limit) (the agent does)"
+            )
         c = self.config = config
         self.state_dim, self.action_dim = S, A = state_dim, action_dim
         self.seeds = seeds

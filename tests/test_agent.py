@@ -439,6 +439,43 @@ def test_incumbent_bias_correction_adds_the_models_error_on_the_incumbents_own_e
         BayesPolicySearchAgent("Pendulum-v1", late)
 
 
+def test_incumbent_horizon_episode_is_the_episodes_decisions():
+    # the thesis settings of Pendulum and InvertedPendulum check the whole episode
+    for env_id in ("Pendulum-v1", "InvertedPendulumBulletEnv-v0"):
+        assert thesis_config(env_id).incumbent_horizon == "episode"
+    # the agent makes it the decisions of a real episode: the smaller of max_episode_steps
+    # and the env's time limit (Pendulum-v1: 200), over the action repeat
+    cases = (
+        ({}, 25),
+        ({"action_repeat": 5}, 5),
+        ({"max_episode_steps": None}, 200),
+        ({"max_episode_steps": None, "action_repeat": 2}, 100),
+        ({"max_episode_steps": 400}, 200),
+        ({"incumbent_horizon": 7}, 7),  # a number stays as given
+    )
+    for kw, steps in cases:
+        agent = BayesPolicySearchAgent("Pendulum-v1", tiny(**kw))
+        assert agent.config.incumbent_horizon == steps, kw
+        assert agent.search.config.incumbent_horizon == steps
+    # an episode of unknown length is refused, naming the fix
+    from gymnasium.envs.classic_control import PendulumEnv
+
+    config = tiny(None, max_episode_steps=None, incumbent_horizon="episode")
+    with pytest.raises(ValueError, match="set max_episode_steps, or incumbent_horizon to a"):
+        BayesPolicySearchAgent(PendulumEnv(), config)
+    own = BayesPolicySearchAgent(PendulumEnv(), config.replace(max_episode_steps=30))
+    assert own.config.incumbent_horizon == 30
+    for bad in ("whole", True, 2.5):
+        with pytest.raises(ValueError, match="incumbent_horizon must be an integer"):
+            tiny(incumbent_horizon=bad)
+    # below the agent, the world model takes only a number
+    from bayes_policy_search.seeding import Seeds
+    from bayes_policy_search.world_model import WorldModel
+
+    with pytest.raises(ValueError, match="resolve 'episode'"):
+        WorldModel(3, 1, thesis_config("Pendulum-v1"), Seeds(0))
+
+
 def test_incumbent_bias_correction_in_learn_is_logged_from_the_second_check_on():
     config = tiny(
         reward="known", features=20, eval_particles=20, incumbent_horizon=20,

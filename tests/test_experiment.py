@@ -111,6 +111,15 @@ def test_spec_loading_and_one_line_errors(tmp_path):
         assert message in _one_line_error(e), text
 
 
+def test_rows_record_the_episode_check_as_the_steps_it_runs(tmp_path):
+    # Pendulum's thesis setting incumbent_horizon="episode" is its 200 steps, over the
+    # action repeat a spec sets; a number in the overrides stays as given
+    for extra, steps in (("", 200), ("action_repeat = 2\n", 100), ("incumbent_horizon = 7\n", 7)):
+        spec = load_spec(_spec_file(tmp_path, BASE + "[overrides]\n" + extra))
+        config, resolved = resolve_config(spec)
+        assert config.incumbent_horizon == steps and resolved["incumbent_horizon"] == steps
+
+
 def test_override_merge_and_errors(tmp_path):
     spec = load_spec(
         _spec_file(
