@@ -37,7 +37,12 @@ from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.envs import with_action_repeat
 from bayes_policy_search.evaluation import Episode, run_episode
 from bayes_policy_search.seeding import Seeds
-from bayes_policy_search.tasks import get_task, resolve_config
+from bayes_policy_search.tasks import (
+    get_task,
+    resolve_config,
+    resolve_episode_horizon,
+    time_limit_of,
+)
 from bayes_policy_search.world_model import WorldModel
 
 __all__ = [
@@ -250,7 +255,9 @@ def regression_study(
     if reward_features is not None:
         overrides["reward_features"] = reward_features
     config: BPSConfig = resolve_config(task.config(**overrides), task)
-    env = with_action_repeat(task.make_env(), config.action_repeat)
+    raw = task.make_env()
+    config = resolve_episode_horizon(config, time_limit_of(raw))
+    env = with_action_repeat(raw, config.action_repeat)
     try:
         S = int(env.observation_space.shape[0])
         A = int(env.action_space.shape[0])

@@ -24,6 +24,11 @@ def rollout_bytes(config: BPSConfig, state_dim: int, action_dim: int = 1) -> int
         rew_in = dyn_in + (state_dim if c.reward_inputs != "sa" else 0)  # "task": at most sas
         models.append((1, c.reward_features + (rew_in if c.reward_linear_features else 0), 1))
     horizon_check = c.incumbent_horizon or c.horizon
+    if horizon_check == "episode":
+        raise ValueError(
+            "rollout_bytes needs incumbent_horizon as a number of steps: resolve 'episode' "
+            "with tasks.resolve_episode_horizon(config, time_limit) (the agent does)"
+        )
     batches = [
         (c.cmaes.popsize * c.particles, c.horizon),
         ((c.restarts + 2) * c.eval_particles, horizon_check),

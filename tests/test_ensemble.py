@@ -123,7 +123,8 @@ def test_world_model_fits_every_draw_with_the_first_draws_hyperparameters():
             assert not torch.equal(mine.features.omega, first.features.omega)
     engine, judge = w.search_engines(agent.policy)
     assert isinstance(engine, EnsembleEngine) and engine.num_draws == 3
-    assert isinstance(judge, EnsembleEngine) and judge.horizon == cfg.incumbent_horizon
+    assert isinstance(judge, EnsembleEngine)
+    assert judge.horizon == agent.config.incumbent_horizon != engine.horizon
     assert engine.engines[1].dynamics is w.draws[0][0]
     single = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=2, eval_episodes=0), seed=3)
     single.learn(2)

@@ -12,6 +12,7 @@ from agents import BayesPolicySearchAgent, DDPGAgent, PILCOAgent
 from agents.ddpg import DDPGConfig
 from bayes_policy_search import BPSConfig, CMAESConfig, RewardPrior, thesis_config
 from bayes_policy_search.resources import rollout_bytes
+from bayes_policy_search.tasks import resolve_episode_horizon
 from tests.test_agent import PointMass, tiny
 
 
@@ -208,12 +209,18 @@ def test_sizes_that_cannot_fit_are_refused_up_front():
     with pytest.raises(ValueError, match=r"GiB.*reduce one of them") as exc:
         BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", horizon=10**9))
     one_line(exc)
-    small = rollout_bytes(thesis_config("Pendulum-v1"), 3)
+
+    def pendulum(**kw):  # the check over Pendulum-v1's 200 steps, as the agent resolves it
+        return resolve_episode_horizon(thesis_config("Pendulum-v1", **kw), 200)
+
+    small = rollout_bytes(pendulum(), 3)
     assert small < 2**30  # the thesis settings fit comfortably
-    assert rollout_bytes(thesis_config("Pendulum-v1", eval_particles=400), 3) > small
+    assert rollout_bytes(pendulum(eval_particles=400), 3) > small
     # the linear features widen every history row by the model's inputs: S + A = 4 of D = 50
-    linear = rollout_bytes(thesis_config("Pendulum-v1", linear_features=True), 3)
+    linear = rollout_bytes(pendulum(linear_features=True), 3)
     assert small < linear < small * 54 / 50 + 1
+    with pytest.raises(ValueError, match="resolve 'episode'"):
+        rollout_bytes(thesis_config("Pendulum-v1"), 3)
 
 
 def test_ddpg_refuses_nan_observations_while_training():
