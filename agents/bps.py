@@ -29,7 +29,7 @@ from agents import dashboard, persistence
 from bayes_policy_search import model_checks
 from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.envs import check_env_spaces, with_action_repeat
-from bayes_policy_search.evaluation import Episode, evaluate, run_episode
+from bayes_policy_search.evaluation import Episode, EvalResult, evaluate, run_episode
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.optim.cmaes import CMAESTrainer
 from bayes_policy_search.parallel import RolloutWorkers, check_shareable
@@ -298,18 +298,7 @@ class BayesPolicySearchAgent:
         n = self.config.eval_episodes
         if n > 0:
             t0 = time.perf_counter()
-            if self.task.can_make_env and len(self._eval_envs) < n:
-                self._eval_envs += [
-                    with_action_repeat(self.task.make_env(), self.config.action_repeat)
-                    for _ in range(n - len(self._eval_envs))
-                ]
-            res = evaluate(
-                self,
-                self.env,
-                episodes=n,
-                max_steps=self.config.max_decisions,
-                envs=self._eval_envs or None,
-            )
+            res = self.evaluate(n)
             info.update(
                 {
                     "eval/mean_return": res.mean,
@@ -322,6 +311,28 @@ class BayesPolicySearchAgent:
             self.logger.episode(self.num_episodes, info, env_steps=env_steps)
         if self.callback is not None:
             self.callback("episode", info)
+
+    def evaluate(self, episodes: int | None = None) -> EvalResult:
+        """The evaluation after every real episode, on demand: ``episodes`` (default
+        ``config.eval_episodes``) episodes of the current policy on the fixed evaluation seeds,
+        deterministic actions, as long as a real episode (``config.max_decisions``), in
+        lockstep on separate envs of the task where it can make them. A reloaded checkpoint
+        gives the logged ``eval/mean_return`` of its last episode."""
+        n = self.config.eval_episodes if episodes is None else as_int("episodes", episodes, 1)
+        if n < 1:
+            raise ValueError("evaluate: config.eval_episodes is 0; pass episodes >= 1")
+        if self.task.can_make_env and len(self._eval_envs) < n:
+            self._eval_envs += [
+                with_action_repeat(self.task.make_env(), self.config.action_repeat)
+                for _ in range(n - len(self._eval_envs))
+            ]
+        return evaluate(
+            self,
+            self.env,
+            episodes=n,
+            max_steps=self.config.max_decisions,
+            envs=self._eval_envs or None,
+        )
 
     def close(self) -> None:
         """Stop the rollout worker processes (``workers > 1``); a later epoch starts new ones."""

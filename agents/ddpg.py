@@ -24,7 +24,7 @@ from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckA
 from agents import persistence
 from bayes_policy_search.envs import check_env_spaces
 from bayes_policy_search.envs.wrappers import FiniteCheckWrapper
-from bayes_policy_search.evaluation import evaluate
+from bayes_policy_search.evaluation import EvalResult, evaluate
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.tasks import Task, resolve_task
 from bayes_policy_search.validation import as_device, as_int, check_fields
@@ -100,9 +100,7 @@ class _EpisodeRecorder(BaseCallback):
                 "env_steps": a.env_steps,
             }
             if a.num_episodes % a.config.eval_every == 0:
-                info["eval/mean_return"] = evaluate(
-                    a, a.eval_env, episodes=a.config.eval_episodes
-                ).mean
+                info["eval/mean_return"] = a.evaluate().mean
             a.history.append(info)
             if a.logger is not None:
                 scalars = {
@@ -200,6 +198,15 @@ class DDPGAgent:
         if self.logger is not None:
             self.logger.flush()
         return self
+
+    def evaluate(self, episodes: int | None = None) -> EvalResult:
+        """The evaluation of training, on demand: ``episodes`` (default
+        ``config.eval_episodes``) episodes on the fixed evaluation seeds and ``eval_env``,
+        deterministic actions."""
+        n = self.config.eval_episodes if episodes is None else as_int("episodes", episodes, 1)
+        if n < 1:
+            raise ValueError("evaluate: config.eval_episodes is 0; pass episodes >= 1")
+        return evaluate(self, self.eval_env, episodes=n)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         return self.model.predict(observation, state, episode_start, deterministic)

@@ -28,10 +28,10 @@ from torch import Tensor
 from agents import persistence
 from agents.pilco_control import RBFController
 from bayes_policy_search.envs.registry import check_env_spaces
-from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, evaluate, run_episode
+from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, EvalResult, evaluate, run_episode
 from bayes_policy_search.logger import Logger
 from bayes_policy_search.tasks import Task, get_task
-from bayes_policy_search.validation import as_device
+from bayes_policy_search.validation import as_device, as_int
 
 __all__ = ["PILCOBaseAgent"]
 
@@ -265,9 +265,7 @@ class PILCOBaseAgent:
             }
             row.update({k: float(v) for k, v in info.items()})
             if c.eval_episodes > 0:
-                row["eval/mean_return"] = evaluate(
-                    self, self.eval_env, episodes=c.eval_episodes, max_steps=c.max_episode_steps
-                ).mean
+                row["eval/mean_return"] = self.evaluate(c.eval_episodes).mean
             row["rollout/episode_return"] = row["return"]
             row["time/episode_s"] = time.perf_counter() - t0
             self.history.append(row)
@@ -278,6 +276,16 @@ class PILCOBaseAgent:
         if self.logger is not None:
             self.logger.flush()
         return self
+
+    def evaluate(self, episodes: int | None = None) -> EvalResult:
+        """The evaluation after every real episode, on demand: ``episodes`` (default
+        ``config.eval_episodes``) episodes on the fixed evaluation seeds and ``eval_env``,
+        deterministic actions, as long as a real episode (``config.max_episode_steps``)."""
+        c = self.config
+        n = c.eval_episodes if episodes is None else as_int("episodes", episodes, 1)
+        if n < 1:
+            raise ValueError("evaluate: config.eval_episodes is 0; pass episodes >= 1")
+        return evaluate(self, self.eval_env, episodes=n, max_steps=c.max_episode_steps)
 
     # ------------------------------------------------------------------ SB3 surface
     def predict(

@@ -36,7 +36,6 @@ from agents import persistence
 from agents.bps import BayesPolicySearchAgent
 from bayes_policy_search import BPSConfig, thesis_config
 from bayes_policy_search.envs import make_env
-from bayes_policy_search.evaluation import evaluate
 
 SCRIPT_FLAGS = """script flags (every other flag is a field of the agent's config, below):
   --env ID            gymnasium id (default Pendulum-v1)
@@ -203,8 +202,8 @@ def finish(agent, run_dir: Path, t0: float, quiet: bool) -> int:
     path = run_dir / "agent.pt"
     agent.save(path)
     reloaded = type(agent).load(path)
-    env = getattr(reloaded, "eval_env", reloaded.env)  # the PILCO agents' separate one
-    res = evaluate(reloaded, env, episodes=max(1, agent.config.eval_episodes))
+    # the agent's own evaluation, as in training: its episode length and (BPS) lockstep envs
+    res = reloaded.evaluate(max(1, agent.config.eval_episodes))
     summary = {
         "run_dir": os.fspath(run_dir),
         "episodes": agent.num_episodes,
@@ -307,7 +306,7 @@ def train_ddpg_and_finish(agent, run_dir: Path, config, episodes, quiet: bool) -
     path = run_dir / "agent.zip"
     agent.save(path)
     reloaded = DDPGAgent.load(path, config=config)
-    res = evaluate(reloaded, reloaded.eval_env, episodes=max(1, config.eval_episodes))
+    res = reloaded.evaluate(max(1, config.eval_episodes))
     if not quiet:
         print(f"saved {path}; reloaded agent: eval mean return {res.mean:.2f}", flush=True)
     return 0

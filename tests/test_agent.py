@@ -208,6 +208,25 @@ def tiny_train_cmd(logdir, episodes=2, generations=2, *extra):
     return [sys.executable, str(ROOT / "scripts" / "train.py"), *args, "--quiet", *extra]
 
 
+def test_evaluate_is_the_logged_evaluation_after_a_reload(tmp_path):
+    # episodes of max_episode_steps = 30, not the env's 200: training's evaluation and the
+    # reloaded agent's run as long as a real episode, in lockstep on the same envs
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(max_episode_steps=30, eval_episodes=2))
+    agent.learn()
+    logged = agent.history[-1]["eval/mean_return"]
+    assert agent.evaluate().mean == logged
+    agent.save(tmp_path / "agent.pt")
+    again = BayesPolicySearchAgent.load(tmp_path / "agent.pt")
+    assert again.evaluate().mean == logged and len(again.evaluate(3).returns) == 3
+    whole = evaluate(again, again.env, episodes=2)  # the env's own 200 steps: another task
+    assert whole.mean < logged - 100
+    for bad in (0, 1.5):
+        with pytest.raises(ValueError, match="episodes must be an integer"):
+            again.evaluate(bad)
+    with pytest.raises(ValueError, match="eval_episodes is 0; pass episodes >= 1"):
+        BayesPolicySearchAgent("Pendulum-v1", tiny(eval_episodes=0)).evaluate()
+
+
 def test_train_script_smoke_and_tensorboard_scalars(tmp_path):
     cmd = tiny_train_cmd(
         tmp_path, 3, 2, "--keep-incumbent", "--incumbent-horizon", "6", "--restarts", "1"

@@ -79,6 +79,7 @@ def test_ddpg_never_evaluates_on_its_training_env():
     assert agent.env is env and agent.eval_env.unwrapped is not env.unwrapped
     agent.learn(episodes=3)  # an evaluation after every episode (eval_every=1)
     assert [h["steps"] for h in agent.history] == [200, 200, 200]
+    assert agent.evaluate().mean == agent.history[-1]["eval/mean_return"]  # on demand, the same
     with pytest.raises(ValueError, match="separate"):
         DDPGAgent(env, TINY, eval_env=env)
 

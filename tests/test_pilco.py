@@ -266,6 +266,9 @@ def test_history_and_evaluation_on_a_separate_env(monkeypatch):
     for h in agent.history:
         assert {"episode", "return", "steps", "eval/mean_return"} <= set(h)
         assert h["steps"] == 20 and np.isfinite(h["eval/mean_return"])
+    # on demand, the same evaluation: the eval env, episodes of max_episode_steps
+    assert agent.evaluate().mean == agent.history[-1]["eval/mean_return"]
+    assert seen[-1] is agent.eval_env
     env = gymnasium.make("Pendulum-v1")
     on_object = PILCOAgent(env, TINY)
     assert on_object.env is env and on_object.eval_env is not env
