@@ -209,7 +209,10 @@ def evaluate(
     With ``envs`` (at least one per seed, each a separate instance of the same task) and an
     agent that declares ``batched_episodes = True``, the episodes run in lockstep
     (:func:`run_episodes_lockstep`); otherwise one after another on ``env``. Both give the same
-    returns up to round-off.
+    returns up to round-off between a batched and a single policy forward, which a long
+    episode can amplify: on InvertedPendulum a failing policy's mean was 330.7 in lockstep and
+    310.5 one after another (saturated actions switch a step apart). ``agent.evaluate()``
+    always runs training's path.
     """
     if seeds is None:
         seeds = [EVAL_SEED_OFFSET + i for i in range(episodes)]
