@@ -275,10 +275,9 @@ THESIS_TASKS: dict[str, Task] = {
                 "features": 50,
                 "reward_features": 150,
                 "incumbent_horizon": "episode",  # its 200 steps: the check sees past H
-                # a second search from fresh weights per epoch; the other tasks keep 0: on
-                # MountainCar it changed no count at 1.9x the time, on InvertedPendulum the
-                # stays fell from 4 to 0 of 10 (docs/findings.md; mountaincar_restarts_1,
-                # invertedpendulum_restarts_1)
+                # a second search from fresh weights per epoch; InvertedPendulum shares it
+                # (below); MountainCar keeps 0: it changed no count at 1.9x the time, and the
+                # double pendulum: not measured (docs/findings.md; mountaincar_restarts_1)
                 "restarts": 1,
                 # 8 of the 30 particles go on where the previous generation's best left its
                 # particles, so the fitness sees the steps past H = 35 where the models predict
@@ -344,12 +343,17 @@ THESIS_TASKS: dict[str, Task] = {
             # 13/20
             # (invertedpendulum_continued_check_1000 against today's defaults before it and
             # invertedpendulum_continued_starts, whose 150-step check gave 13/20 and 9/20);
-            # the check alone changed no count (invertedpendulum_check_1000_seeds_10_19)
+            # the check alone changed no count (invertedpendulum_check_1000_seeds_10_19).
+            # Pendulum's second search per epoch from fresh weights, judged over the episode:
+            # reach by 3 on 16/18 seeds against 12/18, stays 14/18 against 11/18, at 2x the
+            # wall time (invertedpendulum_continued_check_restarts_1*, seeds 0-17; with the
+            # 150-step check it lost every stay: invertedpendulum_restarts_1)
             settings=_BULLET
             | {
                 "incumbent_tolerance": 0.001,
                 "continued_starts": 0.25,
                 "incumbent_horizon": "episode",
+                "restarts": 1,
             },
         ),
         # The reward is a function of the pre-step state only (see envs/rewards.py).
