@@ -429,8 +429,14 @@ def resolve_episode_horizon(config: BPSConfig, time_limit: int | None) -> BPSCon
 
 
 def time_limit_of(env: Any) -> int | None:
-    """The env's own time limit in env steps (``env.spec.max_episode_steps``; None: none)."""
+    """The env's own time limit in env steps: ``env.spec.max_episode_steps``, else that of a
+    ``gymnasium.wrappers.TimeLimit`` among its wrappers (an env built without a spec); None:
+    none."""
     limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+    while limit is None and isinstance(env, gymnasium.Wrapper):
+        if isinstance(env, gymnasium.wrappers.TimeLimit):
+            limit = env._max_episode_steps
+        env = env.env
     return None if limit is None else int(limit)
 
 

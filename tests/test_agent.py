@@ -484,6 +484,9 @@ def test_incumbent_horizon_episode_is_the_episodes_decisions():
         BayesPolicySearchAgent(PendulumEnv(), config)
     own = BayesPolicySearchAgent(PendulumEnv(), config.replace(max_episode_steps=30))
     assert own.config.incumbent_horizon == 30
+    # a TimeLimit wrapper on an env without a spec is its time limit too
+    limited = BayesPolicySearchAgent(gymnasium.wrappers.TimeLimit(PendulumEnv(), 40), config)
+    assert limited.config.incumbent_horizon == 40
     for bad in ("whole", True, 2.5):
         with pytest.raises(ValueError, match="incumbent_horizon must be an integer"):
             tiny(incumbent_horizon=bad)
