@@ -345,8 +345,8 @@ THESIS_TASKS: dict[str, Task] = {
             # invertedpendulum_continued_starts, whose 150-step check gave 13/20 and 9/20);
             # the check alone changed no count (invertedpendulum_check_1000_seeds_10_19).
             # Pendulum's second search per epoch from fresh weights, judged over the episode:
-            # reach by 3 on 16/18 seeds against 12/18, stays 14/18 against 11/18, at 2x the
-            # wall time (invertedpendulum_continued_check_restarts_1*, seeds 0-17; with the
+            # reach by 3 on 18/20 seeds against 14/20, stays 16/20 against 13/20, at 2x the
+            # wall time (invertedpendulum_continued_check_restarts_1*, seeds 0-19; with the
             # 150-step check it lost every stay: invertedpendulum_restarts_1)
             settings=_BULLET
             | {
