@@ -93,11 +93,18 @@ def _final_returns(run_dir):
     return [h["return"] for h in agent.history], agent.policy.get_flat()
 
 
-@pytest.mark.parametrize("kill_after_episodes", [1, 2])
-def test_kill_9_then_resume_equals_uninterrupted(tmp_path, kill_after_episodes):
-    ref = tmp_path / "ref"
+@pytest.fixture(scope="module")
+def uninterrupted_run(tmp_path_factory):
+    """The run directory of the uninterrupted reference that every kill point is held to."""
+    ref = tmp_path_factory.mktemp("ref")
     subprocess.run(_train_cmd(ref), check=True, timeout=300)
     (ref_dir,) = list(ref.iterdir())
+    return ref_dir
+
+
+@pytest.mark.parametrize("kill_after_episodes", [1, 2])
+def test_kill_9_then_resume_equals_uninterrupted(tmp_path, uninterrupted_run, kill_after_episodes):
+    ref_dir = uninterrupted_run
     logdir = tmp_path / "killed"
     proc = subprocess.Popen(_train_cmd(logdir))
     deadline = time.time() + 240
