@@ -25,6 +25,16 @@ shows how each real episode in the checkpoint ended: its length, the largest rew
 paid (how far towards the goal its data reach) and its last 6 transitions (observation after
 the step, and the action). Where the episodes of a balance task end with the cart at the end
 of its rail, the wall, not the pole's control, ended them.
+
+    python scripts/diagnose.py RUN/agent.pt --reward-at 1,0,0,0 --reward-at -1,0,0,0
+
+prints what the learned reward model predicts at each input (``s, a``, or ``s, a, s'`` where
+the task's reward reads the next state; Pendulum: cos, sin, angular velocity, torque): its mean
+and epistemic sd, beside the mean reward it was fitted on (its prior mean, where it reverts far
+from the data), the largest reward it was fitted on, and its length-scales in input units. If
+the goal is predicted at about the prior mean with the prior's sd, the data have not been near
+it and the fit knows it; if it is predicted confidently low, the fit carries other regions'
+rewards there.
 """
 
 from __future__ import annotations
@@ -52,11 +62,20 @@ def main() -> int:
     p.add_argument(
         "--episode-ends", type=int, metavar="K", help="show the last K steps of each real episode"
     )
+    p.add_argument(
+        "--reward-at",
+        action="append",
+        metavar="X",
+        help="the learned reward's prediction at this comma-separated input (repeatable)",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     agent = BayesPolicySearchAgent.load(args.checkpoint)
     if args.episode_ends is not None:
         episode_ends(agent, args.episode_ends)
+        return 0
+    if args.reward_at is not None:
+        reward_at(agent, [_floats(x) for x in args.reward_at])
         return 0
     if not agent.world.fitted:
         raise SystemExit(
@@ -112,6 +131,51 @@ def main() -> int:
     m = np.array([r[1:] for r in rows]).mean(0)
     print("| mean | " + " | ".join(f"{v:.1f}" for v in m) + " |")
     return 0
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise SystemExit(
+            f"diagnose: --reward-at takes comma-separated numbers, received {text!r}"
+        ) from None
+
+
+def reward_at(
+    agent: BayesPolicySearchAgent, points: list[list[float]]
+) -> list[tuple[float, float]]:
+    """Print, and return as ``(mean, epistemic sd)``, the learned reward model's prediction at
+    each input of ``points`` (see the module doc)."""
+    model = agent.world.reward_model
+    if model is None:
+        raise SystemExit("diagnose: --reward-at needs a learned reward; this agent's is known")
+    if not agent.world.fitted:
+        raise SystemExit("diagnose: --reward-at needs a checkpoint saved after a model fit")
+    S, A = agent.state_dim, agent.action_dim
+    layout = f"s ({S}), a ({A})" + (f", s' ({S})" if model.in_dim > S + A else "")
+    if any(len(x) != model.in_dim for x in points):
+        bad = next(len(x) for x in points if len(x) != model.in_dim)
+        raise SystemExit(
+            f"diagnose: --reward-at takes {model.in_dim} numbers, {layout}; received {bad}"
+        )
+    x = torch.tensor(points, dtype=torch.float64)
+    with torch.no_grad():
+        mean, var = model.predict(x, include_noise=False)
+        scales = (model.features.lengthscale.reshape(-1, model.in_dim)[0] * model.x_std).tolist()
+    n = agent.world.fit_episodes
+    rew = np.concatenate(agent.world.data["rew"][:n])
+    print(
+        f"{agent.task.env_id}: the learned reward fitted on {n} episodes ({len(rew)} steps, "
+        f"largest reward {float(rew.max()):.3f}); prior mean {float(model.y_mean[0]):.3f}; "
+        f"length-scales in input units ({layout}): " + " ".join(f"{v:.3g}" for v in scales)
+    )
+    print("| input | predicted mean | epistemic sd |")
+    print("|---|---|---|")
+    rows = [(float(m), float(v) ** 0.5) for m, v in zip(mean[:, 0], var[:, 0])]
+    for point, (m, sd) in zip(points, rows):
+        print(f"| {', '.join(f'{v:g}' for v in point)} | {m:.3f} | {sd:.3f} |")
+    return rows
 
 
 def episode_ends(agent: BayesPolicySearchAgent, k: int) -> list[tuple[int, int, np.ndarray]]:

@@ -251,3 +251,39 @@ def test_run_episode_refuses_hold_without_random_actions():
 
     with pytest.raises(ValueError, match="applies to random actions only"):
         run_episode(gymnasium.make("Pendulum-v1"), None, seed=0, hold=3)
+
+
+def test_diagnose_reward_at_prints_the_learned_rewards_prediction(capsys):
+    import torch
+
+    from agents import BayesPolicySearchAgent
+    from bayes_policy_search import thesis_config
+
+    diagnose = _load_diagnose_script()
+    small = dict(horizon=4, particles=3, features=6, reward_features=6, eval_episodes=0,
+                 restarts=0, **TINY)  # fmt: skip
+    small["cmaes"] = {"generations": 1, "popsize": 4}
+    agent = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **small), seed=0)
+    agent.learn(2)
+    model = agent.world.reward_model
+    points = [[1.0, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.5, 1.0]]
+    rows = diagnose.reward_at(agent, points)
+    out = capsys.readouterr().out
+    mean, var = model.predict(torch.tensor(points, dtype=torch.float64), include_noise=False)
+    np.testing.assert_allclose([r[0] for r in rows], mean[:, 0].detach(), rtol=1e-12)
+    np.testing.assert_allclose([r[1] ** 2 for r in rows], var[:, 0].detach(), rtol=1e-12)
+    rew = np.concatenate(agent.world.data["rew"][: agent.world.fit_episodes])
+    assert f"largest reward {float(rew.max()):.3f}" in out
+    assert f"prior mean {float(rew.mean()):.3f}" in out  # the fit's targets are centred
+    raw = model.features.lengthscale.detach()[0] * model.x_std
+    assert " ".join(f"{v:.3g}" for v in raw.tolist()) in out
+    assert f"| 1, 0, 0, 0 | {rows[0][0]:.3f} | {rows[0][1]:.3f} |" in out
+    with pytest.raises(SystemExit, match="takes 4 numbers, s \\(3\\), a \\(1\\); received 3"):
+        diagnose.reward_at(agent, [[1.0, 0.0, 0.0]])
+    with pytest.raises(SystemExit, match="comma-separated numbers"):
+        diagnose._floats("1,x")
+    known = BayesPolicySearchAgent(
+        "Pendulum-v1", thesis_config("Pendulum-v1", reward="known", **small), seed=0
+    )
+    with pytest.raises(SystemExit, match="needs a learned reward"):
+        diagnose.reward_at(known, points)
