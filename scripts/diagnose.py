@@ -26,7 +26,7 @@ paid (how far towards the goal its data reach) and its last 6 transitions (obser
 the step, and the action). Where the episodes of a balance task end with the cart at the end
 of its rail, the wall, not the pole's control, ended them.
 
-    python scripts/diagnose.py RUN/agent.pt --reward-at 1,0,0,0 --reward-at -1,0,0,0
+    python scripts/diagnose.py RUN/agent.pt --reward-at=1,0,0,0 --reward-at=-1,0,0,0
 
 prints what the learned reward model predicts at each input (``s, a``, or ``s, a, s'`` where
 the task's reward reads the next state; Pendulum: cos, sin, angular velocity, torque): its mean
