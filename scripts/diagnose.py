@@ -66,7 +66,8 @@ def main() -> int:
         "--reward-at",
         action="append",
         metavar="X",
-        help="the learned reward's prediction at this comma-separated input (repeatable)",
+        help="the learned reward's prediction at this comma-separated input (repeatable; "
+        "--reward-at=X where X starts with a minus sign)",
     )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
