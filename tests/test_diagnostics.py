@@ -220,16 +220,28 @@ def test_diagnose_policy_of_judges_a_later_policy_by_earlier_models(tmp_path, ca
     assert len(diagnose.judge_other_policy(a1, a1_later, args)) == 2
 
 
-def test_diagnose_episode_ends_shows_the_last_steps_of_every_real_episode(capsys):
-    from agents import BayesPolicySearchAgent
-    from bayes_policy_search import thesis_config
-
-    diagnose = _load_diagnose_script()
+def _two_episode_config(**overrides):
     small = dict(horizon=4, particles=3, features=6, reward_features=6, eval_episodes=0,
                  restarts=0, **TINY)  # fmt: skip
     small["cmaes"] = {"generations": 1, "popsize": 4}
-    agent = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **small), seed=0)
-    agent.learn(2)
+    from bayes_policy_search import thesis_config
+
+    return thesis_config("Pendulum-v1", **small, **overrides)
+
+
+@pytest.fixture(scope="module")
+def two_episode_agent():
+    """A small Pendulum agent after its random and one policy episode (read, not changed)."""
+    from agents import BayesPolicySearchAgent
+
+    return BayesPolicySearchAgent("Pendulum-v1", _two_episode_config(), seed=0).learn(2)
+
+
+def test_diagnose_episode_ends_shows_the_last_steps_of_every_real_episode(
+    capsys, two_episode_agent
+):
+    diagnose = _load_diagnose_script()
+    agent = two_episode_agent
     rows = diagnose.episode_ends(agent, 3)
     out = capsys.readouterr().out
     assert "episode 1 (random)" in out and "episode 2 (policy)" in out
@@ -253,18 +265,13 @@ def test_run_episode_refuses_hold_without_random_actions():
         run_episode(gymnasium.make("Pendulum-v1"), None, seed=0, hold=3)
 
 
-def test_diagnose_reward_at_prints_the_learned_rewards_prediction(capsys):
+def test_diagnose_reward_at_prints_the_learned_rewards_prediction(capsys, two_episode_agent):
     import torch
 
     from agents import BayesPolicySearchAgent
-    from bayes_policy_search import thesis_config
 
     diagnose = _load_diagnose_script()
-    small = dict(horizon=4, particles=3, features=6, reward_features=6, eval_episodes=0,
-                 restarts=0, **TINY)  # fmt: skip
-    small["cmaes"] = {"generations": 1, "popsize": 4}
-    agent = BayesPolicySearchAgent("Pendulum-v1", thesis_config("Pendulum-v1", **small), seed=0)
-    agent.learn(2)
+    agent = two_episode_agent
     model = agent.world.reward_model
     points = [[1.0, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.5, 1.0]]
     rows = diagnose.reward_at(agent, points)
@@ -282,8 +289,6 @@ def test_diagnose_reward_at_prints_the_learned_rewards_prediction(capsys):
         diagnose.reward_at(agent, [[1.0, 0.0, 0.0]])
     with pytest.raises(SystemExit, match="comma-separated numbers"):
         diagnose._floats("1,x")
-    known = BayesPolicySearchAgent(
-        "Pendulum-v1", thesis_config("Pendulum-v1", reward="known", **small), seed=0
-    )
+    known = BayesPolicySearchAgent("Pendulum-v1", _two_episode_config(reward="known"), seed=0)
     with pytest.raises(SystemExit, match="needs a learned reward"):
         diagnose.reward_at(known, points)
