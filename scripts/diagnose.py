@@ -40,6 +40,7 @@ rewards there.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -55,14 +56,15 @@ from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, run_episode
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("checkpoint")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--particles", type=int, default=50)
+    p.add_argument("--episodes", type=int, help="evaluation episodes (default 10)")
+    p.add_argument("--particles", type=int, help="imagined particles (default 50)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--policy-of", metavar="CHECKPOINT", help="judge this agent's policy instead")
-    p.add_argument(
+    mode = p.add_mutually_exclusive_group()  # one question per call: none is silently skipped
+    mode.add_argument("--policy-of", metavar="CHECKPOINT", help="judge this agent's policy instead")
+    mode.add_argument(
         "--episode-ends", type=int, metavar="K", help="show the last K steps of each real episode"
     )
-    p.add_argument(
+    mode.add_argument(
         "--reward-at",
         action="append",
         metavar="X",
@@ -70,6 +72,12 @@ def main() -> int:
         "--reward-at=X where X starts with a minus sign)",
     )
     args = p.parse_args()
+    if args.episode_ends is not None or args.reward_at is not None:
+        for flag in ("episodes", "particles"):
+            if getattr(args, flag) is not None:
+                p.error(f"--{flag} has no use with --episode-ends or --reward-at; drop it")
+    args.episodes = 10 if args.episodes is None else args.episodes
+    args.particles = 50 if args.particles is None else args.particles
     torch.set_num_threads(args.threads)
     agent = BayesPolicySearchAgent.load(args.checkpoint)
     if args.episode_ends is not None:
@@ -136,11 +144,14 @@ def main() -> int:
 
 def _floats(text: str) -> list[float]:
     try:
-        return [float(v) for v in text.split(",")]
+        values = [float(v) for v in text.split(",")]
     except ValueError:
+        values = [float("nan")]
+    if not all(math.isfinite(v) for v in values):
         raise SystemExit(
-            f"diagnose: --reward-at takes comma-separated numbers, received {text!r}"
-        ) from None
+            f"diagnose: --reward-at takes comma-separated finite numbers, received {text!r}"
+        )
+    return values
 
 
 def reward_at(

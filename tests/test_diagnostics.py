@@ -287,8 +287,9 @@ def test_diagnose_reward_at_prints_the_learned_rewards_prediction(capsys, two_ep
     assert f"| 1, 0, 0, 0 | {rows[0][0]:.3f} | {rows[0][1]:.3f} |" in out
     with pytest.raises(SystemExit, match="takes 4 numbers, s \\(3\\), a \\(1\\); received 3"):
         diagnose.reward_at(agent, [[1.0, 0.0, 0.0]])
-    with pytest.raises(SystemExit, match="comma-separated numbers"):
-        diagnose._floats("1,x")
+    for bad in ("1,x", "1,nan,0,0", "inf"):
+        with pytest.raises(SystemExit, match="comma-separated finite numbers"):
+            diagnose._floats(bad)
     known = BayesPolicySearchAgent("Pendulum-v1", _two_episode_config(reward="known"), seed=0)
     with pytest.raises(SystemExit, match="needs a learned reward"):
         diagnose.reward_at(known, points)
