@@ -293,3 +293,37 @@ def test_diagnose_reward_at_prints_the_learned_rewards_prediction(capsys, two_ep
     known = BayesPolicySearchAgent("Pendulum-v1", _two_episode_config(reward="known"), seed=0)
     with pytest.raises(SystemExit, match="needs a learned reward"):
         diagnose.reward_at(known, points)
+
+
+def test_diagnose_main_runs_one_mode_and_refuses_flags_it_would_ignore(
+    tmp_path, monkeypatch, capsys, two_episode_agent
+):
+    diagnose = _load_diagnose_script()
+    ckpt = tmp_path / "agent.pt"
+    two_episode_agent.save(ckpt)
+
+    def main(*argv: str) -> tuple[int | str | None, str, str]:
+        monkeypatch.setattr("sys.argv", ["diagnose.py", *argv])
+        try:
+            code = diagnose.main()
+        except SystemExit as e:
+            code = e.code
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    code, out, err = main(str(ckpt), "--reward-at=1,0,0,0", "--reward-at=-1,0,0.5,1")
+    assert code == 0 and err == ""
+    assert "| 1, 0, 0, 0 |" in out and "| -1, 0, 0.5, 1 |" in out
+    code, out, _ = main(str(ckpt), "--episode-ends", "2")
+    assert code == 0 and "episode 2 (policy)" in out and "| 1, 0, 0, 0 |" not in out
+    refused = [
+        (["--episode-ends", "1", "--reward-at=1,0,0,0"], "not allowed with argument"),
+        (["--reward-at=1,0,0,0", "--policy-of", str(ckpt)], "not allowed with argument"),
+        (["--episode-ends", "1", "--episodes", "3"], "--episodes has no use with"),
+        (["--reward-at=1,0,0,0", "--particles", "5"], "--particles has no use with"),
+    ]
+    for argv, message in refused:
+        code, out, err = main(str(ckpt), *argv)
+        assert code == 2 and message in err and out == "", argv
+    code, _, _ = main(str(ckpt), "--reward-at=1,nan,0,0")
+    assert "comma-separated finite numbers" in str(code)
