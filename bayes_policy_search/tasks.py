@@ -347,7 +347,8 @@ THESIS_TASKS: dict[str, Task] = {
             # Pendulum's second search per epoch from fresh weights, judged over the episode:
             # reach by 3 on 18/20 seeds against 14/20, stays 16/20 against 13/20, at 2x the
             # wall time (invertedpendulum_continued_check_restarts_1*, seeds 0-19; with the
-            # 150-step check it lost every stay: invertedpendulum_restarts_1)
+            # 150-step check it lost every stay: invertedpendulum_restarts_1). On new seeds
+            # 20-29 these defaults give 7/10 and 6/10 (invertedpendulum_defaults_seeds_20_29)
             settings=_BULLET
             | {
                 "incumbent_tolerance": 0.001,
