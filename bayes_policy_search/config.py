@@ -166,6 +166,13 @@ class BPSConfig:
     """sample imagined rewards from the reward predictive (seed code) instead of its mean"""
     reward_prior: RewardPrior | None = None
     """hand-set reward hyperparameters (None: fit them by LML)"""
+    reward_prior_mean: Literal["data", "zero"] = "data"
+    """the LML-fitted reward model's prior mean, where it returns off the data: ``data``, the
+    mean reward it was fitted on (targets standardised); ``zero``, zero in raw reward units
+    (targets scaled by their root mean square, not centred), the thesis's zero-mean weight
+    prior (3.1) on the rewards as the env pays them. Thesis ambiguity: it says nothing of
+    standardising the targets. After a random Pendulum episode at the bottom, ``data`` puts
+    the unvisited upright at the bottom's mean, about -8 per step (docs/findings.md)"""
     reward_prior_check: float | None = 5.0
     """with a ``reward_prior``: once an observed reward lies more than this many predictive
     standard deviations from the hand-set model fitted on all data, the data have rejected the
@@ -376,6 +383,12 @@ class BPSConfig:
             raise ValueError(
                 "reward_linear_features needs an LML-fitted reward model, and reward_prior "
                 "hand-sets its hyperparameters: drop one of them"
+            )
+        if self.reward_prior_mean != "data" and self.reward_prior is not None:
+            raise ValueError(
+                f"reward_prior_mean={self.reward_prior_mean!r} is a setting of the LML-fitted "
+                "reward model, and reward_prior hand-sets its hyperparameters in raw units "
+                "(prior mean zero): drop one of them"
             )
         if self.reward_prior_check is not None and self.reward_prior_check <= 0:
             raise ValueError(

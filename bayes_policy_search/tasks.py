@@ -526,6 +526,7 @@ def resolve_config(config: BPSConfig | None, task: Task) -> BPSConfig:
     for name, given in (
         ("reward_linear_features", config.reward_linear_features),
         ("reward_prior", config.reward_prior is not None),
+        ("reward_prior_mean", config.reward_prior_mean != "data"),
     ):
         if given and reward != "learned":
             raise ValueError(

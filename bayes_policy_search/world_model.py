@@ -169,6 +169,7 @@ class WorldModel:
                 "max_lengthscale": c.reward_max_lengthscale,
                 "max_snr": c.max_snr,
                 "linear": c.reward_linear_features,
+                "center_targets": c.reward_prior_mean == "data",
             }
         else:
             extra = {

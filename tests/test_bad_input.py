@@ -62,6 +62,12 @@ CASES = [
         "reward_linear_features needs an LML-fitted reward model",
     ),
     (
+        "a zero reward prior mean with a hand-set reward prior",
+        lambda: thesis_config("Pendulum-v1", reward_prior_mean="zero", reward_prior={}),
+        ValueError,
+        "reward_prior_mean='zero' is a setting of the LML-fitted reward model",
+    ),
+    (
         "incumbent tolerance 1",
         lambda: thesis_config("Pendulum-v1", incumbent_tolerance=1.0),
         ValueError,

@@ -33,10 +33,15 @@ def _same(a, b):
     assert len(da) == len(db) and all((x == y).all() for x, y in zip(da, db))
 
 
-@pytest.mark.parametrize("linear", [False, True])
-def test_resume_continues_bit_for_bit(tmp_path, linear):
-    # with linear features the checkpoint also carries their fitted amplitudes
-    extra = {"linear_features": True, "reward_linear_features": True} if linear else {}
+@pytest.mark.parametrize("variant", ["defaults", "linear", "zero_reward_mean"])
+def test_resume_continues_bit_for_bit(tmp_path, variant):
+    # with linear features the checkpoint also carries their fitted amplitudes; with a zero
+    # reward prior mean the reward model's scale of uncentred targets
+    extra = {
+        "defaults": {},
+        "linear": {"linear_features": True, "reward_linear_features": True},
+        "zero_reward_mean": {"reward_prior_mean": "zero"},
+    }[variant]
     cfg = tiny(episodes=4, eval_episodes=1, **extra)
     full = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=5).learn(checkpoint_dir=tmp_path / "a")
     part = BayesPolicySearchAgent("Pendulum-v1", cfg, seed=5).learn(

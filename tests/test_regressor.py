@@ -229,3 +229,27 @@ def test_linear_features_state_dict_round_trip_and_penalty():
     assert math.isclose(float(m.hyperparameter_penalty()), lin + se + ls, rel_tol=1e-10)
     with pytest.raises(ValueError, match="linear_std"):
         BLRRegressor(1, 1, 30, linear=True, linear_std=0.0)
+
+
+def test_uncentred_targets_return_to_zero_off_the_data():
+    # rewards near -8 on the data: centred, the model returns to their mean off the data;
+    # scaled by their root mean square only, it returns to zero (the zero-mean weight prior)
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(120, 1, generator=g, dtype=f64) * 2 - 1
+    y = -8.0 + torch.sin(3 * x) + 0.01 * torch.randn(120, 1, generator=g, dtype=f64)
+    # far from the data, averaged over many points: a finite set of random features does not
+    # decay to the prior mean at every point, but oscillates about it
+    far = torch.cat([torch.linspace(-60, -6, 200), torch.linspace(6, 60, 200)]).to(f64)[:, None]
+    near = torch.linspace(-0.9, 0.9, 9, dtype=f64).unsqueeze(-1)
+    means = {}
+    for center in (True, False):
+        m = BLRRegressor(1, 1, 100, center_targets=center)
+        m.fit(x, y)
+        rms = float(y.square().mean().sqrt())
+        assert float(m.y_mean[0]) == (float(y.mean()) if center else 0.0)
+        assert math.isclose(float(m.y_std[0]), float(y.std(unbiased=False)) if center else rms)
+        # on the data both fit it
+        assert float((m.predict(near)[0] - (-8.0 + torch.sin(3 * near))).abs().max()) < 0.1
+        means[center] = float(m.predict(far)[0].mean())
+    assert abs(means[True] - float(y.mean())) < 1.0, means  # the data's mean, -8
+    assert abs(means[False]) < 1.0, means  # zero

@@ -66,8 +66,8 @@ def test_mountaincar_cap_leaves_out_the_terminal_steps():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"reward_linear_features": True}, {"reward_prior": {}}],
-    ids=["reward_linear_features", "reward_prior"],
+    [{"reward_linear_features": True}, {"reward_prior": {}}, {"reward_prior_mean": "zero"}],
+    ids=["reward_linear_features", "reward_prior", "reward_prior_mean"],
 )
 def test_learned_reward_settings_with_a_known_reward_are_an_error(kwargs):
     """A setting of the learned reward model is never silently dropped for a known reward,

@@ -8,9 +8,11 @@ tasks). Internally both are ``G`` groups of ``M`` target columns: ``G = O, M = 1
 
 Inputs are standardised with the data's statistics, targets are ``y`` or ``y - x[..., :O]``
 (``delta=True``: the next-state change, when the first O inputs are the state) standardised per
-output. Hyperparameters (length-scales, signal amplitude, noise) maximise the log marginal
-likelihood by L-BFGS in float64, the noise kept above a floor so that it cannot collapse on
-deterministic data.
+output (``center_targets=False``: scaled by their root mean square, not centred, so that the
+model's prior mean is zero in raw units, the thesis's zero-mean weight prior on the targets as
+given, and off the data it returns to zero rather than to the data's mean). Hyperparameters
+(length-scales, signal amplitude, noise) maximise the log marginal likelihood by L-BFGS in
+float64, the noise kept above a floor so that it cannot collapse on deterministic data.
 
 ``linear=True`` (not in the thesis) appends the ``in_dim`` standardised inputs, scaled by a
 fitted ``sl / sqrt(in_dim)``, to the random features: the kernel is SE + linear,
@@ -58,6 +60,9 @@ class BLRRegressor(nn.Module):
         noise_std_floor: lower bound of the fitted noise std (normalised units).
         normalize_targets: standardise targets; off, targets are used as given (for
             hand-set hyperparameters in raw units).
+        center_targets: with ``normalize_targets``, subtract the targets' mean (the prior mean
+            is then the data's mean); False: divide by their root mean square only (the prior
+            mean is zero in raw units).
         max_lengthscale: soft bound on the fitted length-scales relative to the input std
             (and ``1 / max_lengthscale`` below), see :meth:`hyperparameter_penalty`; None: none.
         max_snr: soft bound on the fitted signal-to-noise ratio ``tau sf / sigma`` (and
@@ -84,6 +89,7 @@ class BLRRegressor(nn.Module):
         prior_std: float = 1.0,
         noise_std_floor: float = 1e-3,
         normalize_targets: bool = True,
+        center_targets: bool = True,
         max_lengthscale: float | None = 100.0,
         max_snr: float | None = 500.0,
         linear: bool = False,
@@ -121,6 +127,7 @@ class BLRRegressor(nn.Module):
         self.shared_covariance = bool(shared_covariance)
         self.delta = bool(delta)
         self.normalize_targets = bool(normalize_targets)
+        self.center_targets = bool(center_targets)
         self.noise_std_floor = float(noise_std_floor)
         self.max_lengthscale = None if max_lengthscale is None else float(max_lengthscale)
         self.max_snr = None if max_snr is None else float(max_snr)
@@ -281,9 +288,11 @@ class BLRRegressor(nn.Module):
             self.x_mean.copy_(x.mean(0))
             self.x_std.copy_(_safe_std(x))
             t = y - x[:, : self.out_dim] if self.delta else y
-            if self.normalize_targets:
+            if self.normalize_targets and self.center_targets:
                 self.y_mean.copy_(t.mean(0))
                 self.y_std.copy_(_safe_std(t))
+            elif self.normalize_targets:  # scaled, not centred: the prior mean stays zero
+                self.y_std.copy_(_safe_rms(t))
         xn = self.normalize_inputs(x)
         tn = self.targets(x, y)
         n_points = x.shape[0] * self.out_dim
@@ -409,6 +418,12 @@ class BLRRegressor(nn.Module):
             self.posterior = blr.BLRPosterior.from_state_dict(state["posterior"])
         else:
             self.posterior = None
+
+
+def _safe_rms(t: Tensor) -> Tensor:
+    """Root mean square per column, 1 where the column is all zeros."""
+    rms = t.square().mean(0).sqrt()
+    return torch.where(rms > 0, rms, torch.ones_like(rms))
 
 
 def _safe_std(t: Tensor) -> Tensor:
