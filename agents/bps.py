@@ -170,6 +170,14 @@ class BayesPolicySearchAgent:
         total = self.config.episodes if episodes is None else as_int("episodes", episodes, low=1)
         if checkpoint_dir is not None and self.num_episodes == 0:
             self.checkpoint(checkpoint_dir)  # the first (random) episode is resumable too
+        if (
+            self.workers > 1
+            and self._pool is None
+            and total > max(self.num_episodes, self.config.random_episodes)
+        ):
+            # started now, the workers import torch and this package while the random
+            # episodes run and the first fit runs, not while the first search waits for them
+            self._pool = RolloutWorkers(self.workers)
         while self.num_episodes < total:
             if self.num_episodes < self.config.random_episodes:
                 self._random_episode()

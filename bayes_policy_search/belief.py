@@ -203,7 +203,14 @@ class TrackedPosterior:
     # ------------------------------------------------------------------ per step
     def features(self, x: Tensor) -> Features:
         """Whitened features and fitted-posterior mean at raw inputs ``x (B, in_dim)``."""
-        x = x.to(torch.float64).expand(self.num_groups, *x.shape)
+        x = x.to(torch.float64)
+        if self.num_groups == 1 and self.linear is None:
+            # one group (the reward, a shared-covariance model): 2-D GEMMs, the same products
+            # as the batched ones below at about 2/3 of a batch-of-one bmm's time with MKL
+            cos = torch.addmm(self.phase[0], x, self.freq_t[0]).cos_()
+            psi, mean = cos @ self.whiten_t[0], cos @ self.w0_amp[0]
+            return Features(psi.unsqueeze(0), mean.unsqueeze(0))
+        x = x.expand(self.num_groups, *x.shape)
         cos = torch.baddbmm(self.phase, x, self.freq_t).cos_()
         if self.linear is None:
             return Features(cos @ self.whiten_t, cos @ self.w0_amp)

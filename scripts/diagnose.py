@@ -30,11 +30,11 @@ of its rail, the wall, not the pole's control, ended them.
 
 prints what the learned reward model predicts at each input (``s, a``, or ``s, a, s'`` where
 the task's reward reads the next state; Pendulum: cos, sin, angular velocity, torque): its mean
-and epistemic sd, beside the mean reward it was fitted on (its prior mean, where it reverts far
-from the data), the largest reward it was fitted on, and its length-scales in input units. If
-the goal is predicted at about the prior mean with the prior's sd, the data have not been near
-it and the fit knows it; if it is predicted confidently low, the fit carries other regions'
-rewards there.
+and epistemic sd, beside its prior mean, where it reverts far from the data (the mean reward it
+was fitted on, or zero with ``reward_prior_mean="zero"``), the largest reward it was fitted on,
+and its length-scales in input units. If the goal is predicted at about the prior mean with the
+prior's sd, the data have not been near it and the fit knows it; if it is predicted confidently
+low, the fit carries other regions' rewards there.
 """
 
 from __future__ import annotations

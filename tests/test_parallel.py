@@ -103,6 +103,20 @@ def test_checkpoint_holds_no_workers(tmp_path):
     assert np.isfinite(again.history[-1]["return"])
 
 
+def test_workers_start_with_learn_only_where_a_search_follows():
+    """learn() starts the worker processes before the random episode (their imports overlap
+    it and the first fit), and none for a call that runs no policy search."""
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(), seed=1, workers=2)
+    try:
+        agent.learn(1)  # the random episode only
+        assert agent._pool is None
+        agent.learn(2)
+        assert agent._pool is not None and agent._pool.workers == 2
+    finally:
+        agent.close()
+    assert agent._pool is None
+
+
 def test_train_script_workers_flag(tmp_path):
     """`train.py --workers 2` trains and resumes with two processes; a bad value is one line."""
     import json
