@@ -172,7 +172,8 @@ class BPSConfig:
     (targets scaled by their root mean square, not centred), the thesis's zero-mean weight
     prior (3.1) on the rewards as the env pays them. Thesis ambiguity: it says nothing of
     standardising the targets. After a random Pendulum episode at the bottom, ``data`` puts
-    the unvisited upright at the bottom's mean, about -8 per step (docs/findings.md)"""
+    the unvisited upright at the bottom's mean, about -8 per step; ``zero`` there is optimism
+    about every unvisited state, and no lever on Pendulum by episode 3 (docs/findings.md)"""
     reward_prior_check: float | None = 5.0
     """with a ``reward_prior``: once an observed reward lies more than this many predictive
     standard deviations from the hand-set model fitted on all data, the data have rejected the
