@@ -115,6 +115,19 @@ def test_workers_start_with_learn_only_where_a_search_follows():
     finally:
         agent.close()
     assert agent._pool is None
+    fresh = BayesPolicySearchAgent("Pendulum-v1", tiny(), seed=1, workers=2)
+    random_episode, seen = fresh._random_episode, []
+
+    def recording_random_episode():
+        seen.append(fresh._pool is not None)  # the workers exist while it runs
+        random_episode()
+
+    fresh._random_episode = recording_random_episode
+    try:
+        fresh.learn(2)
+    finally:
+        fresh.close()
+    assert seen == [True]
 
 
 def test_train_script_workers_flag(tmp_path):
