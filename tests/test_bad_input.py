@@ -74,6 +74,12 @@ CASES = [
         "incumbent_tolerance must be in",
     ),
     (
+        "centred raw targets",
+        lambda: BLRRegressor(2, 1, 5, normalize_targets=False, center_targets=True),
+        ValueError,
+        "center_targets=True needs normalize_targets=True",
+    ),
+    (
         "linear_std 0",
         lambda: BLRRegressor(2, 1, 5, linear=True, linear_std=0.0),
         ValueError,

@@ -253,3 +253,6 @@ def test_uncentred_targets_return_to_zero_off_the_data():
         means[center] = float(m.predict(far)[0].mean())
     assert abs(means[True] - float(y.mean())) < 1.0, means  # the data's mean, -8
     assert abs(means[False]) < 1.0, means  # zero
+    # the default centres exactly when standardising: raw targets keep the zero prior mean
+    assert BLRRegressor(1, 1, 4).center_targets
+    assert not BLRRegressor(1, 1, 4, normalize_targets=False).center_targets

@@ -62,7 +62,8 @@ class BLRRegressor(nn.Module):
             hand-set hyperparameters in raw units).
         center_targets: with ``normalize_targets``, subtract the targets' mean (the prior mean
             is then the data's mean); False: divide by their root mean square only (the prior
-            mean is zero in raw units).
+            mean is zero in raw units). None (default): centre exactly when standardising;
+            True with ``normalize_targets=False`` is refused (raw targets are never centred).
         max_lengthscale: soft bound on the fitted length-scales relative to the input std
             (and ``1 / max_lengthscale`` below), see :meth:`hyperparameter_penalty`; None: none.
         max_snr: soft bound on the fitted signal-to-noise ratio ``tau sf / sigma`` (and
@@ -89,7 +90,7 @@ class BLRRegressor(nn.Module):
         prior_std: float = 1.0,
         noise_std_floor: float = 1e-3,
         normalize_targets: bool = True,
-        center_targets: bool = True,
+        center_targets: bool | None = None,
         max_lengthscale: float | None = 100.0,
         max_snr: float | None = 500.0,
         linear: bool = False,
@@ -127,7 +128,14 @@ class BLRRegressor(nn.Module):
         self.shared_covariance = bool(shared_covariance)
         self.delta = bool(delta)
         self.normalize_targets = bool(normalize_targets)
-        self.center_targets = bool(center_targets)
+        if center_targets and not normalize_targets:
+            raise ValueError(
+                "center_targets=True needs normalize_targets=True (raw targets are used as "
+                "given, prior mean zero); drop center_targets or standardise the targets"
+            )
+        self.center_targets = (
+            self.normalize_targets if center_targets is None else bool(center_targets)
+        )
         self.noise_std_floor = float(noise_std_floor)
         self.max_lengthscale = None if max_lengthscale is None else float(max_lengthscale)
         self.max_snr = None if max_snr is None else float(max_snr)
