@@ -263,6 +263,9 @@ THESIS_TASKS: dict[str, Task] = {
             target_state=(1.0, 0.0, 0.0),
             cost_weights=(1.0, 1.0, 0.0),  # chord distance of the unit pole's tip to upright
             solved_threshold=-200.0,
+            # Thesis ambiguity: 4.1 gives Pendulum's torque as a in [-1, 1], yet its lowest
+            # reward uses a = 2 and 4.1.3 scales the policy's output to the env's own bounds;
+            # we act in the env's [-2, 2], as gymnasium's Pendulum-v0 and -v1 both define it
             settings={
                 "horizon": 35,
                 "particles": 30,
