@@ -287,9 +287,9 @@ THESIS_TASKS: dict[str, Task] = {
                 # failures: reach by 3 / stays through 10 on 13/10 of 20 seeds against 5/3
                 # (docs/findings.md; pendulum_continued_starts*). MountainCar and
                 # InvertedPendulum share it (the latter with a check over its episode); the
-                # double pendulum keeps 0: on its new seeds 10-11 it reached 9100 by episode
-                # 10 on 1 of 2 against 0 of 2, too few seeds to change a default
-                # (inverteddoublependulum_continued_starts_seeds_10_11)
+                # double pendulum keeps 0: on its new seeds 10-15 it reached 9100 by episode
+                # 10 on 1 of 6 (the defaults 0 of 4 on 10-13), though on all of 10-13 by
+                # episode 12 (inverteddoublependulum_continued_starts_seeds_10_11, _12_15)
                 "continued_starts": 0.25,
             },
         ),
