@@ -154,6 +154,10 @@ def make_progress(quiet: bool, t0: float, generations: int | None = None):
     bar: list[tqdm] = []
 
     def progress(event: str, info: dict) -> None:
+        # a signal whose KeyboardInterrupt Python swallowed (raised inside a weakref callback
+        # or a destructor, where it is only reported as "Exception ignored") stops the run here
+        if _INTERRUPTED:
+            raise KeyboardInterrupt
         if quiet:
             return
         if event == "generation":  # a CMA-ES progress bar per epoch, on stderr
@@ -316,6 +320,8 @@ def train_and_finish(agent, run_dir: Path, t0: float, quiet: bool, episodes=None
     """Learn with a checkpoint after every episode; on Ctrl-C/SIGTERM keep the last one."""
     try:
         agent.learn(episodes, checkpoint_dir=run_dir)
+        if _INTERRUPTED:  # the signal's KeyboardInterrupt was swallowed after the last callback
+            raise KeyboardInterrupt
     except BaseException as exc:
         if not stopped(exc):
             raise

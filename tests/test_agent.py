@@ -754,3 +754,14 @@ def test_random_episode_holds_each_action_for_random_action_hold_steps():
     assert len(set(plain.world.data["act"][0][:, 0].tolist())) == 25
     with pytest.raises(ValueError, match="random_action_hold must be an integer >= 1"):
         tiny(random_action_hold=0)
+
+
+def test_train_script_stops_after_a_swallowed_interrupt():
+    """A SIGTERM whose KeyboardInterrupt Python swallowed (raised inside a weakref callback,
+    seen in a CI run: the run went on and exited 0) stops the run at the next callback."""
+    train = _train_module()
+    progress = train.make_progress(True, 0.0)
+    progress("episode", {})  # no signal: nothing happens
+    train._INTERRUPTED.append(15)
+    with pytest.raises(KeyboardInterrupt):
+        progress("episode", {})
