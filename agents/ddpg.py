@@ -19,6 +19,7 @@ import gymnasium
 import numpy as np
 from stable_baselines3 import DDPG
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger as SB3Logger
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
 from agents import persistence
@@ -192,6 +193,9 @@ class DDPGAgent:
             budget = max(budget, 10_000_000)  # the episode count stops it
             if self.num_episodes >= episodes:
                 return self
+        # SB3's own logger, left unset, makes an empty tempdir/SB3-<time> folder per learn()
+        # even at verbose=0; ours (tensorboard_log) records the episodes instead
+        self.model.set_logger(SB3Logger(folder=None, output_formats=[]))
         self.model.learn(
             budget, callback=_EpisodeRecorder(self, episodes), reset_num_timesteps=False
         )

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import tempfile
+
 import numpy as np
 import pytest
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -30,6 +32,13 @@ def test_ddpg_learn_predict_save_load_round_trip(tmp_path):
     loaded = DDPGAgent.load(tmp_path / "ddpg", config=TINY)
     assert np.array_equal(agent.predict(obs)[0], loaded.predict(obs)[0])
     assert loaded.num_episodes == 2
+
+
+def test_ddpg_learn_writes_no_folder_of_its_own(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # SB3's default logger's home
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    DDPGAgent("Pendulum-v1", TINY, seed=0).learn(episodes=1)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_ddpg_load_asks_again_for_an_env_object_an_id_would_not_rebuild(tmp_path):
