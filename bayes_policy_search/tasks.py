@@ -291,7 +291,9 @@ THESIS_TASKS: dict[str, Task] = {
                 # 10 on 1 of 6 (the defaults 0 of 4 on 10-13), though on all of 10-13 by
                 # episode 12 (inverteddoublependulum_continued_starts_seeds_10_11, _12_15);
                 # with the check over its episode 2 of 2 by episode 10, at 1.75x the defaults'
-                # time: too few seeds (inverteddoublependulum_continued_check_seeds_10_11)
+                # time: too few seeds (inverteddoublependulum_continued_check_seeds_10_11);
+                # with InvertedPendulum's tolerance as well, 0 of 4 on seeds 12-15
+                # (inverteddoublependulum_full_check_seeds_12_15)
                 "continued_starts": 0.25,
             },
         ),
