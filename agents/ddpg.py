@@ -194,8 +194,10 @@ class DDPGAgent:
             if self.num_episodes >= episodes:
                 return self
         # SB3's own logger, left unset, makes an empty tempdir/SB3-<time> folder per learn()
-        # even at verbose=0; ours (tensorboard_log) records the episodes instead
-        self.model.set_logger(SB3Logger(folder=None, output_formats=[]))
+        # even at verbose=0; ours (tensorboard_log) records the episodes instead. SB3's own
+        # TensorBoard log, where the config's extra asks for one, is left as asked
+        if self.model.tensorboard_log is None:
+            self.model.set_logger(SB3Logger(folder=None, output_formats=[]))
         self.model.learn(
             budget, callback=_EpisodeRecorder(self, episodes), reset_num_timesteps=False
         )
