@@ -282,9 +282,11 @@ class TrackedPosterior:
             self.max_prior_quad = self.max_prior_quad.clamp_min(max_quad0)
         return Prediction(mean, quad, g, pg if self.probes is not None else None)
 
-    def sample(self, pred: Prediction, eps: Tensor) -> Tensor:
-        """``y = mean + sqrt(noise_var (1 + quad)) eps``: ``(G, B, M)`` normalised targets."""
-        std = torch.sqrt(self.noise_var[:, None] * (1.0 + pred.quad))
+    def sample(self, pred: Prediction, eps: Tensor, aleatoric: bool = True) -> Tensor:
+        """``y = mean + sqrt(noise_var (1 + quad)) eps``: ``(G, B, M)`` normalised targets.
+        ``aleatoric=False``: ``sqrt(noise_var quad)``, the epistemic part only
+        (``BPSConfig.imagined_noise = "epistemic"``)."""
+        std = torch.sqrt(self.noise_var[:, None] * (float(aleatoric) + pred.quad))
         return pred.mean + std.unsqueeze(-1) * eps
 
     def observe(self, pred: Prediction, y: Tensor) -> None:

@@ -70,6 +70,16 @@ class BPSConfig:
     """P, Monte Carlo particles per candidate"""
     gamma: float = 0.995
     """discount of the imagined return"""
+    imagined_noise: Literal["predictive", "epistemic"] = "predictive"
+    """what each imagined step draws its next state (and, with ``sample_reward``, its reward)
+    from: ``predictive``, the models' predictive ``noise_var (1 + phi^T A^-1 phi)`` (thesis
+    3.1, 3.3); ``epistemic``, its epistemic part ``noise_var phi^T A^-1 phi`` only, the
+    uncertainty about the mean. Not in the thesis. Why: on a deterministic simulator the
+    fitted noise is the features' misfit, not randomness of the env, and a fresh draw of it at
+    every imagined step is a random walk the real system does not have: on the double
+    pendulum it ends the imagined particles of a policy that holds 160-325 real steps at a
+    median of about 110 (docs/findings.md). Each particle's posterior still observes its draw
+    under the fitted noise (eq. 3.3 unchanged)"""
     imagined_termination: bool | None = None
     """end imagined particles where the task's termination function (Task.terminal_fn, e.g.
     MountainCar's goal) says the real episode would end; the thesis's rollouts never end (4.2).

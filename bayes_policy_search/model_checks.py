@@ -54,6 +54,7 @@ def imagine_under_actions(
         reward_model=world.reward_model,
         reward_fn=world.reward_fn if world.reward_model is None else None,
         reward_inputs=c.reward_inputs, track_belief=c.belief_tracking,
+        aleatoric=c.imagined_noise == "predictive",
         state_low=world.state_low, state_high=world.state_high,
     )  # fmt: skip
     starts = s0.reshape(1, -1).expand(num, -1).to(torch.float64)

@@ -62,6 +62,9 @@ class RolloutEngine:
             or ``[s, a, s']`` (``"sas"``); or None with ``reward_fn``.
         reward_fn: known torch reward ``(s, a, s') -> r``.
         sample_reward: sample the learned reward from its predictive (seed code) or use the mean.
+        aleatoric: draw imagined steps (and sampled rewards) from the whole predictive,
+            ``noise_var (1 + quad)`` (the thesis); False: from its epistemic part
+            ``noise_var quad`` only (``BPSConfig.imagined_noise``).
         track_belief: update every particle's posteriors at every step (thesis eq. 3.3); off,
             every step predicts under the fitted posterior ("sans hyperstate").
         embedding: the belief embedding fed to the policy, or None for a state-only policy.
@@ -104,6 +107,7 @@ class RolloutEngine:
         reward_fn: RewardFn | None = None,
         reward_inputs: str = "sa",
         sample_reward: bool = True,
+        aleatoric: bool = True,
         track_belief: bool = True,
         embedding: BeliefEmbedding | None = None,
         state_low: Tensor | None = None,
@@ -144,6 +148,7 @@ class RolloutEngine:
         self.reward_model, self.reward_fn = reward_model, reward_fn
         self.reward_inputs = reward_inputs
         self.sample_reward = bool(sample_reward)
+        self.aleatoric = bool(aleatoric)
         self.track_belief = bool(track_belief)
         self.embedding = embedding
         self.dtype, self.device = dtype, torch.device(device)
@@ -314,7 +319,7 @@ class RolloutEngine:
             x = torch.cat([s, a], dim=-1)
             # dynamics: predict, sample s' from the predictive, BayesUpdate (thesis eq. 3.3)
             pred = dyn.predict(dyn.features(x))
-            y = dyn.sample(pred, dyn_eps[t])
+            y = dyn.sample(pred, dyn_eps[t], self.aleatoric)
             dyn.observe(pred, y)
             s_next = self.dynamics.outputs(x, self.dynamics.ungrouped(y))
             if low is not None:
@@ -323,7 +328,9 @@ class RolloutEngine:
             if rew is not None:
                 xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
                 pred_r = rew.predict(rew.features(xr))
-                y_r = rew.sample(pred_r, rew_eps[t]) if self.sample_reward else pred_r.mean
+                y_r = pred_r.mean
+                if self.sample_reward:
+                    y_r = rew.sample(pred_r, rew_eps[t], self.aleatoric)
                 rew.observe(pred_r, y_r)
                 r = self.reward_model.outputs(xr, self.reward_model.ungrouped(y_r)).squeeze(-1)
                 if self.reward_optimism is not None:

@@ -396,6 +396,7 @@ class WorldModel:
             dynamics, policy, horizon=horizon, gamma=c.gamma, reward_model=reward_model,
             reward_fn=self.reward_fn if reward_model is None else None,
             reward_inputs=c.reward_inputs, sample_reward=c.sample_reward,
+            aleatoric=c.imagined_noise == "predictive",
             track_belief=c.belief_tracking, embedding=self.embedding, state_low=self.state_low,
             state_high=self.state_high,
             terminal_fn=self.terminal_fn if c.imagined_termination else None,

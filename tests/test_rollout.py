@@ -39,10 +39,14 @@ def _policy(belief_dim, seed=0):
     )
 
 
-def _reference(dyn, rew, policy, emb, theta, s0, noise, H, gamma, track, optimism=None):
+def _reference(
+    dyn, rew, policy, emb, theta, s0, noise, H, gamma, track, optimism=None, aleatoric=True
+):
     """A slow, obvious rollout: one particle at a time, Cholesky posteriors via blr.update.
     ``optimism = (beta, cap)``: each reward ``r`` plus ``max(0, min(beta sd, cap - r))``, sd
-    the epistemic sd of the particle's reward posterior (BPSConfig.reward_optimism)."""
+    the epistemic sd of the particle's reward posterior (BPSConfig.reward_optimism).
+    ``aleatoric=False``: draws from the predictive without the noise variance
+    (BPSConfig.imagined_noise = "epistemic")."""
     policy = _policy(policy.belief_dim)
     policy.set_flat(theta)
     out = []
@@ -71,12 +75,12 @@ def _reference(dyn, rew, policy, emb, theta, s0, noise, H, gamma, track, optimis
             new_posts = []
             # dynamics
             phi = dyn.phi(dyn.normalize_inputs(x))  # (G, D)
-            mean, var = blr.predict(posts[0], phi.unsqueeze(-2))  # (G, 1, M), (G, 1)
+            mean, var = blr.predict(posts[0], phi.unsqueeze(-2), include_noise=aleatoric)
             y = mean[:, 0] + var.sqrt() * noise.dynamics[t, :, p]  # (G, M)
             new_posts.append(blr.update(posts[0], phi, y) if track else posts[0])
             s_next = dyn.outputs(x, dyn.ungrouped(y))
             phi_r = rew.phi(rew.normalize_inputs(x))
-            mean_r, var_r = blr.predict(posts[1], phi_r.unsqueeze(-2))
+            mean_r, var_r = blr.predict(posts[1], phi_r.unsqueeze(-2), include_noise=aleatoric)
             y_r = mean_r[:, 0] + var_r.sqrt() * noise.reward[t, :, p]
             new_posts.append(blr.update(posts[1], phi_r, y_r) if track else posts[1])
             r = rew.outputs(x, rew.ungrouped(y_r))[0]
@@ -116,6 +120,38 @@ def test_batched_engine_equals_per_particle_loop(track, belief_input, shared, li
     for c in range(C):
         ref = _reference(dyn, rew, policy, emb, thetas[c], s0, noise, H, 0.9, track)
         torch.testing.assert_close(res.returns[c], ref, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("kernel", ["fused", "torch"])
+@pytest.mark.parametrize("track", [True, False])
+def test_epistemic_noise_equals_per_particle_loop(track, kernel):
+    """BPSConfig.imagined_noise = "epistemic": the engine's draws without the noise variance
+    against the slow loop's, and different from the whole predictive's."""
+    dyn, rew = _fitted_models()
+    policy = _policy(3)
+    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5))
+    H, P, C = 6, 4, 3
+    gen = torch.Generator().manual_seed(1)
+    thetas = torch.randn(C, policy.num_params, generator=gen, dtype=f64)
+    s0 = torch.randn(P, S, generator=gen, dtype=f64)
+    kw = {"horizon": H, "gamma": 0.9, "reward_model": rew, "embedding": emb}
+    eng = RolloutEngine(dyn, policy, track_belief=track, kernel=kernel, aleatoric=False, **kw)
+    noise = eng.draw_noise(P, gen)
+    res = eng.evaluate(thetas, s0, noise, record=True)
+    for c in range(C):
+        ref = _reference(
+            dyn, rew, policy, emb, thetas[c], s0, noise, H, 0.9, track, aleatoric=False
+        )
+        torch.testing.assert_close(res.returns[c], ref, rtol=1e-10, atol=1e-10)
+    full = RolloutEngine(dyn, policy, track_belief=track, kernel=kernel, **kw)
+    base = full.evaluate(thetas, s0, noise, record=True)
+    # the first step, from the same states and actions: the same draws, scaled down by
+    # sqrt(quad / (1 + quad)) about the same predictive mean
+    torch.testing.assert_close(res.actions[:, :, 0], base.actions[:, :, 0])
+    for c in range(C):
+        mean0, _ = dyn.predict(torch.cat([s0, res.actions[c, :, 0]], -1))
+        small = (res.states[c, :, 1] - mean0).abs()
+        assert bool((small < (base.states[c, :, 1] - mean0).abs()).all())
 
 
 @pytest.mark.parametrize("kernel", ["fused", "torch"])
