@@ -81,3 +81,32 @@ class _ActionReplay:
         a = self.actions[self.t].expand(*s.shape[:-1], self.action_dim)
         self.t += 1
         return a
+
+
+def imagined_ends(
+    world: WorldModel, states: Tensor, actions: Tensor
+) -> tuple[np.ndarray, np.ndarray]:
+    """How long recorded imagined particles last, and what ended them: from ``states (P, T +
+    1, S)`` and ``actions (P, T, A)`` of ``RolloutEngine.evaluate(..., record=True)``, the
+    steps each particle lasted ``(P,)`` (T where none ended it) and why ``(P,)``:
+    ``"termination"`` (the task's terminal_fn), ``"boundary"`` (its boundary_fn, which wins a
+    tie, as the engine ends a particle at either), or ``"none"``. Judged as the engine judges
+    them, on ``(s_t, a_t, s_{t+1})``, with the functions the world's config turns on."""
+    c = world.config
+    s, s_next = states[:, :-1], states[:, 1:]
+    T = actions.shape[1]
+    lasted = np.full(states.shape[0], T)
+    cause = np.full(states.shape[0], "none", dtype=object)
+    checks = [
+        ("termination", world.terminal_fn if c.imagined_termination else None),
+        ("boundary", world.boundary_fn if c.imagined_boundary else None),
+    ]
+    for name, fn in checks:
+        if fn is None:
+            continue
+        ends = torch.as_tensor(fn(s, actions, s_next)).bool().numpy()  # (P, T)
+        first = np.where(ends.any(1), ends.argmax(1) + 1, T + 1)
+        hit = first <= lasted
+        cause[hit & (first <= T)] = name
+        lasted = np.minimum(lasted, first)
+    return np.minimum(lasted, T), cause

@@ -26,6 +26,14 @@ paid (how far towards the goal its data reach) and its last 6 transitions (obser
 the step, and the action). Where the episodes of a balance task end with the cart at the end
 of its rail, the wall, not the pole's control, ended them.
 
+    python scripts/diagnose.py RUN/agent.pt --imagined-ends --imagined-noise epistemic
+
+shows how long the policy's real evaluation episodes last against its imagined particles from
+the same start states over the episode's whole length, and whether the task's termination or
+its boundary (a rail's end) ended them. Particles that end far sooner than the real episodes
+judge the policy in a world harsher than the real one; ``--imagined-noise`` (any mode that
+imagines) overrides the checkpoint's ``imagined_noise`` to compare.
+
     python scripts/diagnose.py RUN/agent.pt --reward-at=1,0,0,0 --reward-at=-1,0,0,0
 
 prints what the learned reward model predicts at each input (``s, a``, or ``s, a, s'`` where
@@ -50,7 +58,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.bps import BayesPolicySearchAgent
+from bayes_policy_search import model_checks
 from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, run_episode
+from bayes_policy_search.tasks import episode_decisions, time_limit_of
 
 
 def main() -> int:
@@ -65,11 +75,21 @@ def main() -> int:
         "--episode-ends", type=int, metavar="K", help="show the last K steps of each real episode"
     )
     mode.add_argument(
+        "--imagined-ends",
+        action="store_true",
+        help="how long the policy's imagined particles last against its real episodes",
+    )
+    mode.add_argument(
         "--reward-at",
         action="append",
         metavar="X",
         help="the learned reward's prediction at this comma-separated input (repeatable; "
         "--reward-at=X where X starts with a minus sign)",
+    )
+    p.add_argument(
+        "--imagined-noise",
+        choices=("predictive", "epistemic"),
+        help="imagine with this BPSConfig.imagined_noise instead of the checkpoint's",
     )
     args = p.parse_args()
     if args.episode_ends is not None or args.reward_at is not None:
@@ -80,6 +100,10 @@ def main() -> int:
     args.particles = 50 if args.particles is None else args.particles
     torch.set_num_threads(args.threads)
     agent = BayesPolicySearchAgent.load(args.checkpoint)
+    if args.imagined_noise is not None:
+        if args.episode_ends is not None or args.reward_at is not None:
+            p.error("--imagined-noise has no use with --episode-ends or --reward-at; drop it")
+        agent.config = agent.world.config = agent.config.replace(imagined_noise=args.imagined_noise)
     if args.episode_ends is not None:
         episode_ends(agent, args.episode_ends)
         return 0
@@ -93,6 +117,9 @@ def main() -> int:
         )
     if args.policy_of is not None:
         judge_other_policy(agent, BayesPolicySearchAgent.load(args.policy_of), args)
+        return 0
+    if args.imagined_ends:
+        imagined_ends(agent, args)
         return 0
     c = agent.config
     # the policy's belief input reads the fit it was chosen under (config.incumbent_own_fit)
@@ -207,6 +234,41 @@ def episode_ends(agent: BayesPolicySearchAgent, k: int) -> list[tuple[int, int, 
         for j, row in enumerate(last, start=len(nxt) - len(last)):
             print(f"  step {j}: " + " ".join(f"{v:+.3f}" for v in row))
         rows.append((i, len(nxt), last))
+    return rows
+
+
+def imagined_ends(
+    agent: BayesPolicySearchAgent, args: argparse.Namespace
+) -> list[tuple[int, int, float, float, float, dict[str, int]]]:
+    """Print, and return as ``(eval seed, real steps, imagined steps 25th / 50th / 75th
+    percentile, particles by what ended them)``, how long the policy lasts in its real
+    evaluation episodes and its imagined particles from the same start states over the whole
+    episode's decisions, under this agent's models (``model_checks.imagined_ends``)."""
+    c = agent.config
+    T = episode_decisions(c, time_limit_of(agent.env)) or c.incumbent_horizon or c.horizon
+    engine = agent.world.rollout_engine(
+        agent.policy, T, agent.device, agent.world.policy_models, optimistic=False
+    )
+    print(
+        f"{agent.task.env_id}, after {agent.num_episodes} episodes, imagined_noise="
+        f"{c.imagined_noise}, {args.particles} particles over {T} steps"
+    )
+    print("| eval seed | real steps | imagined steps (25th, 50th, 75th pct) | ended by |")
+    print("|---|---|---|---|")
+    gen = torch.Generator().manual_seed(0)
+    theta = agent.policy.get_flat().detach().unsqueeze(0)
+    rows = []
+    for i in range(args.episodes):
+        seed = EVAL_SEED_OFFSET + i
+        ep = run_episode(agent.env, agent, seed=seed, max_steps=c.max_decisions)
+        s0 = torch.as_tensor(ep.observations[:1]).expand(args.particles, -1)
+        res = engine.evaluate(theta, s0, engine.draw_noise(args.particles, gen), record=True)
+        lasted, cause = model_checks.imagined_ends(agent.world, res.states[0], res.actions[0])
+        q = [float(v) for v in np.percentile(lasted, [25, 50, 75])]
+        counts = {k: int((cause == k).sum()) for k in ("termination", "boundary", "none")}
+        rows.append((seed, ep.steps, *q, counts))
+        ended = ", ".join(f"{k} {n}" for k, n in counts.items() if n)
+        print(f"| {seed} | {ep.steps} | {q[0]:.0f}, {q[1]:.0f}, {q[2]:.0f} | {ended} |")
     return rows
 
 

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 from agents.runner import resolve_config, run_seed
 from bayes_policy_search.diagnostics import coverage, regression_study, trajectory_calibration
 from bayes_policy_search.experiment import ExperimentSpec
-from bayes_policy_search.model_checks import one_step_error
+from bayes_policy_search.model_checks import imagined_ends, one_step_error
 from bayes_policy_search.report import markdown_sections, write_figures
 
 TINY = {"max_episode_steps": 30, "fit_iterations": 5}
@@ -220,6 +222,29 @@ def test_diagnose_policy_of_judges_a_later_policy_by_earlier_models(tmp_path, ca
     assert len(diagnose.judge_other_policy(a1, a1_later, args)) == 2
 
 
+def test_diagnose_imagined_ends_runs_the_whole_episode(capsys):
+    import argparse
+
+    from agents import BayesPolicySearchAgent
+    from bayes_policy_search import thesis_config
+    from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, run_episode
+
+    diagnose = _load_diagnose_script()
+    small = dict(horizon=5, particles=3, features=8, reward_features=8, eval_episodes=0,
+                 eval_particles=4, belief_input=False, **TINY)  # fmt: skip
+    small["cmaes"] = {"generations": 2, "popsize": 4}
+    env_id = "MountainCarContinuous-v0"
+    agent = BayesPolicySearchAgent(env_id, thesis_config(env_id, **small), seed=0).learn(2)
+    rows = diagnose.imagined_ends(agent, argparse.Namespace(episodes=2, particles=6))
+    out = capsys.readouterr().out
+    assert "over 30 steps" in out and "imagined_noise=predictive" in out  # the episode's 30
+    for i, (seed, steps, q25, q50, q75, counts) in enumerate(rows):
+        assert seed == EVAL_SEED_OFFSET + i
+        assert steps == run_episode(agent.env, agent, seed=seed, max_steps=30).steps
+        assert 1 <= q25 <= q50 <= q75 <= 30
+        assert sum(counts.values()) == 6 and counts["boundary"] == 0  # MountainCar has none
+
+
 def _two_episode_config(**overrides):
     small = dict(horizon=4, particles=3, features=6, reward_features=6, eval_episodes=0,
                  restarts=0, **TINY)  # fmt: skip
@@ -327,3 +352,32 @@ def test_diagnose_main_runs_one_mode_and_refuses_flags_it_would_ignore(
         assert code == 2 and message in err and out == "", argv
     code, _, _ = main(str(ckpt), "--reward-at=1,nan,0,0")
     assert "comma-separated finite numbers" in str(code)
+
+
+@pytest.mark.parametrize(("termination", "boundary"), [(True, True), (True, False), (False, True)])
+def test_imagined_ends_equals_a_step_by_step_loop(termination, boundary):
+    """model_checks.imagined_ends against a loop over particles and steps: each particle lasts
+    up to its first ending step, a boundary wins a tie, the functions the config turns off
+    never end one."""
+    g = torch.Generator().manual_seed(0)
+    P, T = 40, 12
+    states = torch.cumsum(0.3 * torch.randn(P, T + 1, 2, generator=g, dtype=torch.float64), 1)
+    actions = torch.randn(P, T, 1, generator=g, dtype=torch.float64)
+    term = lambda s, a, s2: s2[..., 1] < -0.8  # noqa: E731
+    wall = lambda s, a, s2: s2[..., 0].abs() >= 1.0  # noqa: E731
+    world = SimpleNamespace(
+        config=SimpleNamespace(imagined_termination=termination, imagined_boundary=boundary),
+        terminal_fn=term,
+        boundary_fn=wall,
+    )
+    lasted, cause = imagined_ends(world, states, actions)
+    for p in range(P):
+        want, why = T, "none"
+        for t in range(T):
+            s, a, s2 = states[p, t], actions[p, t], states[p, t + 1]
+            at_wall, ended = boundary and bool(wall(s, a, s2)), termination and bool(term(s, a, s2))
+            if at_wall or ended:
+                want, why = t + 1, "boundary" if at_wall else "termination"
+                break
+        assert (int(lasted[p]), cause[p]) == (want, why)
+    assert len(set(cause)) >= 2  # the draws end particles in more than one way
