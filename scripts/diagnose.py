@@ -50,6 +50,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +60,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.bps import BayesPolicySearchAgent
 from bayes_policy_search import model_checks
-from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, run_episode
+from bayes_policy_search.evaluation import EVAL_SEED_OFFSET, Episode, run_episode
 from bayes_policy_search.tasks import episode_decisions, time_limit_of
 
 
@@ -137,9 +138,7 @@ def main() -> int:
     print("|---|---|---|---|---|---|")
     gen = torch.Generator().manual_seed(0)
     rows = []
-    for i in range(args.episodes):
-        seed = EVAL_SEED_OFFSET + i
-        ep = run_episode(agent.env, agent, seed=seed, max_steps=c.max_decisions)
+    for seed, ep in _evaluation_episodes(agent, args.episodes):
         T = ep.steps
         disc = c.gamma ** np.arange(T)
         s0 = torch.as_tensor(ep.observations[:1]).expand(args.particles, -1)
@@ -167,6 +166,13 @@ def main() -> int:
     m = np.array([r[1:] for r in rows]).mean(0)
     print("| mean | " + " | ".join(f"{v:.1f}" for v in m) + " |")
     return 0
+
+
+def _evaluation_episodes(agent: BayesPolicySearchAgent, n: int) -> Iterator[tuple[int, Episode]]:
+    """``(eval seed, real episode)`` of ``agent``'s policy on the first ``n`` evaluation seeds."""
+    for i in range(n):
+        seed = EVAL_SEED_OFFSET + i
+        yield seed, run_episode(agent.env, agent, seed=seed, max_steps=agent.config.max_decisions)
 
 
 def _floats(text: str) -> list[float]:
@@ -258,9 +264,7 @@ def imagined_ends(
     gen = torch.Generator().manual_seed(0)
     theta = agent.policy.get_flat().detach().unsqueeze(0)
     rows = []
-    for i in range(args.episodes):
-        seed = EVAL_SEED_OFFSET + i
-        ep = run_episode(agent.env, agent, seed=seed, max_steps=c.max_decisions)
+    for seed, ep in _evaluation_episodes(agent, args.episodes):
         s0 = torch.as_tensor(ep.observations[:1]).expand(args.particles, -1)
         res = engine.evaluate(theta, s0, engine.draw_noise(args.particles, gen), record=True)
         lasted, cause = model_checks.imagined_ends(agent.world, res.states[0], res.actions[0])
@@ -308,9 +312,7 @@ def judge_other_policy(
     gen = torch.Generator().manual_seed(0)
     theta = other.policy.get_flat().detach().unsqueeze(0)
     rows = []
-    for i in range(args.episodes):
-        seed = EVAL_SEED_OFFSET + i
-        ep = run_episode(other.env, other, seed=seed, max_steps=other.config.max_decisions)
+    for seed, ep in _evaluation_episodes(other, args.episodes):
         engine = agent.world.rollout_engine(other.policy, ep.steps, agent.device, optimistic=False)
         s0 = torch.as_tensor(ep.observations[:1]).expand(args.particles, -1)
         noise = engine.draw_noise(args.particles, gen)

@@ -122,21 +122,28 @@ def test_batched_engine_equals_per_particle_loop(track, belief_input, shared, li
         torch.testing.assert_close(res.returns[c], ref, rtol=1e-10, atol=1e-10)
 
 
+def _belief_input_case(spread):
+    """Fitted models, a policy with belief input, 3 candidates, 4 start states ``spread``
+    times a standard normal, and the engine's keyword arguments (H = 6, gamma = 0.9)."""
+    dyn, rew = _fitted_models()
+    policy = _policy(3)
+    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5))
+    gen = torch.Generator().manual_seed(1)
+    thetas = torch.randn(3, policy.num_params, generator=gen, dtype=f64)
+    s0 = spread * torch.randn(4, S, generator=gen, dtype=f64)
+    kw = {"horizon": 6, "gamma": 0.9, "reward_model": rew, "embedding": emb}
+    return dyn, rew, policy, emb, thetas, s0, kw
+
+
 @pytest.mark.parametrize("kernel", ["fused", "torch"])
 @pytest.mark.parametrize("track", [True, False])
 def test_epistemic_noise_equals_per_particle_loop(track, kernel):
     """BPSConfig.imagined_noise = "epistemic": the engine's draws without the noise variance
     against the slow loop's, and different from the whole predictive's."""
-    dyn, rew = _fitted_models()
-    policy = _policy(3)
-    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5))
-    H, P, C = 6, 4, 3
-    gen = torch.Generator().manual_seed(1)
-    thetas = torch.randn(C, policy.num_params, generator=gen, dtype=f64)
-    s0 = torch.randn(P, S, generator=gen, dtype=f64)
-    kw = {"horizon": H, "gamma": 0.9, "reward_model": rew, "embedding": emb}
+    dyn, rew, policy, emb, thetas, s0, kw = _belief_input_case(1.0)
+    H, P, C = kw["horizon"], s0.shape[0], thetas.shape[0]
     eng = RolloutEngine(dyn, policy, track_belief=track, kernel=kernel, aleatoric=False, **kw)
-    noise = eng.draw_noise(P, gen)
+    noise = eng.draw_noise(P, torch.Generator().manual_seed(7))
     res = eng.evaluate(thetas, s0, noise, record=True)
     for c in range(C):
         ref = _reference(
@@ -159,14 +166,9 @@ def test_epistemic_noise_equals_per_particle_loop(track, kernel):
 def test_reward_optimism_equals_per_particle_loop(track, kernel):
     """BPSConfig.reward_optimism: the engine's optimistic rewards against the slow loop, with
     a cap that binds for some particles and steps and not for others."""
-    dyn, rew = _fitted_models()
-    policy = _policy(3)
-    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5))
-    H, P, C = 6, 4, 3
-    gen = torch.Generator().manual_seed(1)
-    thetas = torch.randn(C, policy.num_params, generator=gen, dtype=f64)
-    s0 = 2.0 * torch.randn(P, S, generator=gen, dtype=f64)  # off the data: a larger sd
-    kw = {"horizon": H, "gamma": 0.9, "reward_model": rew, "embedding": emb}
+    dyn, rew, policy, emb, thetas, s0, kw = _belief_input_case(2.0)  # off the data: larger sd
+    H, P, C = kw["horizon"], s0.shape[0], thetas.shape[0]
+    gen = torch.Generator().manual_seed(7)
     plain = RolloutEngine(dyn, policy, track_belief=track, kernel=kernel, **kw)
     noise = plain.draw_noise(P, gen)
     base = plain.evaluate(thetas, s0, noise, record=True)
