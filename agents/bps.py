@@ -240,6 +240,7 @@ class BayesPolicySearchAgent:
         scalars["time/fit_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         engine, judge = self.world.search_engines(self.policy, self.device)
+        scalars["rollout/horizon"] = engine.horizon  # config.horizon_max: it grows
         # before the first policy episode the incumbent is the random initialisation, which
         # no evidence chose, so there is no check
         check = c.keep_incumbent and self.num_episodes > c.random_episodes
@@ -254,7 +255,7 @@ class BayesPolicySearchAgent:
         x0 = self.policy.get_flat()
         last = None
         if check and c.incumbent_bias_correction:  # the incumbent ran the last real episode
-            last = self.world.last_episode_return(c.incumbent_horizon or c.horizon)
+            last = self.world.last_episode_return(c.incumbent_horizon or engine.horizon)
         theta, found = self.search.run(
             x0, engine, judge, check_incumbent=check, on_generation=self._on_generation,
             incumbent_engine=incumbent, last_episode=last,

@@ -66,6 +66,13 @@ class BPSConfig:
     ``action_repeat``"""
     horizon: int = 35
     """H, imagined steps per rollout (each ``action_repeat`` env steps)"""
+    horizon_max: int | None = None
+    """None: every epoch's fitness horizon is ``horizon``. A number: each epoch's horizon is
+    the longest real policy episode so far (decisions; random episodes excluded), clipped to
+    [``horizon``, ``horizon_max``], so that imagined steps past H are spent only once the
+    policy has lived that long where the models can follow it (``WorldModel.horizon``). The
+    incumbent check (with ``incumbent_horizon`` None) and the visited starts follow it. Not in
+    the thesis, whose H is fixed (docs/findings.md, double pendulum)"""
     particles: int = 30
     """P, Monte Carlo particles per candidate"""
     gamma: float = 0.995
@@ -306,6 +313,7 @@ class BPSConfig:
             "particles": 1, "features": 1, "reward_features": 1, "fit_iterations": 0,
             "eval_episodes": 0, "eval_particles": 1, "restarts": 0, "max_episode_steps": 1,
             "incumbent_horizon": 1, "belief_dim": 1, "feature_draws": 1, "action_repeat": 1,
+            "horizon_max": 1,
         }  # fmt: skip
         for name, low in lows.items():
             value = getattr(self, name)
@@ -321,6 +329,11 @@ class BPSConfig:
             raise ValueError(
                 f"max_episode_steps ({self.max_episode_steps}) must be a multiple of "
                 f"action_repeat ({self.action_repeat}): each action is held that many env steps"
+            )
+        if self.horizon_max is not None and self.horizon_max <= self.horizon:
+            raise ValueError(
+                f"horizon_max ({self.horizon_max}) must exceed horizon ({self.horizon}) for the "
+                "horizon to grow: raise it, or set horizon_max=None for a fixed horizon"
             )
         if self.random_episodes > self.episodes:
             raise ValueError(

@@ -23,14 +23,15 @@ def rollout_bytes(config: BPSConfig, state_dim: int, action_dim: int = 1) -> int
     if c.reward != "known":
         rew_in = dyn_in + (state_dim if c.reward_inputs != "sa" else 0)  # "task": at most sas
         models.append((1, c.reward_features + (rew_in if c.reward_linear_features else 0), 1))
-    horizon_check = c.incumbent_horizon or c.horizon
+    fitness_steps = c.horizon_max or c.horizon  # the largest the fitness horizon grows to
+    horizon_check = c.incumbent_horizon or fitness_steps
     if horizon_check == "episode":
         raise ValueError(
             "rollout_bytes needs incumbent_horizon as a number of steps: resolve 'episode' "
             "with tasks.resolve_episode_horizon(config, time_limit) (the agent does)"
         )
     batches = [
-        (c.cmaes.popsize * c.particles, c.horizon),
+        (c.cmaes.popsize * c.particles, fitness_steps),
         ((c.restarts + 2) * c.eval_particles, horizon_check),
     ]
     total = 0
@@ -66,6 +67,6 @@ def check_memory(config: BPSConfig, state_dim: int, action_dim: int = 1) -> None
         raise ValueError(
             f"the imagined rollouts need about {need / 2**30:.1f} GiB (cmaes.popsize x "
             f"particles x horizon x features = {config.cmaes.popsize} x {config.particles} x "
-            f"{config.horizon} x {config.features}), more than the {have / 2**30:.1f} GiB "
-            f"available: reduce one of them"
+            f"{config.horizon_max or config.horizon} x {config.features}), more than the "
+            f"{have / 2**30:.1f} GiB available: reduce one of them"
         )

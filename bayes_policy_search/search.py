@@ -64,7 +64,8 @@ class PolicySearch:
         last_episode: tuple[Tensor, float] | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """CMA-ES from ``x0 (n,)`` (warm start) plus ``config.restarts`` searches from fresh
-        weights, the best judged on ``judge_engine``; then, with ``check_incumbent``, the
+        weights on ``engine`` (whose ``horizon`` is this epoch's H), the best judged on
+        ``judge_engine``; then, with ``check_incumbent``, the
         check against ``x0`` (run on ``incumbent_engine`` where given, and given
         ``last_episode``: see :meth:`incumbent_check`). Returns the chosen ``(n,)`` vector and
         ``cmaes/*`` scalars."""
@@ -84,7 +85,7 @@ class PolicySearch:
             chain = None
             if c.continued_starts > 0:
                 chain = ContinuedStarts(
-                    c.continued_particles, c.horizon, self.episode_steps, self.generator
+                    c.continued_particles, engine.horizon, self.episode_steps, self.generator
                 )
                 chains.append(chain)
 
@@ -235,10 +236,10 @@ class PolicySearch:
     def horizon_returns(
         self, theta: Tensor, ep: Episode, engine: RolloutEngine
     ) -> dict[str, float]:
-        """The chosen policy's imagined return over H from the real episode's start state,
-        and the real episode's discounted return over its first H steps (the dashboards'
-        ``rollout/imagined_return_H`` and ``rollout/real_return_H``)."""
-        T = min(self.config.horizon, ep.steps)
+        """The chosen policy's imagined return over ``engine``'s H from the real episode's
+        start state, and the real episode's discounted return over its first H steps (the
+        dashboards' ``rollout/imagined_return_H`` and ``rollout/real_return_H``)."""
+        T = min(engine.horizon, ep.steps)
         real = float(np.sum(ep.rewards[:T] * self.config.gamma ** np.arange(T)))
         imagined = self.imagined_return(theta, torch.as_tensor(ep.observations[0]), engine)
         return {"rollout/imagined_return_H": imagined, "rollout/real_return_H": real}

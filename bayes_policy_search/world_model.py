@@ -415,14 +415,27 @@ class WorldModel:
             raise RuntimeError("reward_optimism caps at the rewards seen: call fit() first")
         return beta, self.reward_seen_max
 
+    @property
+    def horizon(self) -> int:
+        """This epoch's fitness horizon H: ``config.horizon``, or with ``config.horizon_max``
+        the longest real policy episode so far (decisions; random episodes excluded), clipped
+        to [``horizon``, ``horizon_max``]."""
+        c = self.config
+        if c.horizon_max is None:
+            return c.horizon
+        longest = max((len(o) for o in self.data["obs"][c.random_episodes :]), default=0)
+        return min(max(longest, c.horizon), c.horizon_max)
+
     def search_engines(
         self, policy: PopulationPolicy, device: Any = "cpu"
     ) -> tuple[RolloutEngine | EnsembleEngine, RolloutEngine | EnsembleEngine]:
-        """The engines of one epoch's search: the fitness over H steps, and the incumbent
-        check's judge over ``config.incumbent_horizon`` steps (the same engine where equal)."""
+        """The engines of one epoch's search: the fitness over H steps (:attr:`horizon`), and
+        the incumbent check's judge over ``config.incumbent_horizon`` steps (the same engine
+        where equal)."""
         c = self.config
-        engine = self.rollout_engine(policy, c.horizon, device)
-        if not c.incumbent_horizon or c.incumbent_horizon == c.horizon:
+        H = self.horizon
+        engine = self.rollout_engine(policy, H, device)
+        if not c.incumbent_horizon or c.incumbent_horizon == H:
             return engine, engine
         return engine, self.rollout_engine(policy, c.incumbent_horizon, device)
 
@@ -434,7 +447,7 @@ class WorldModel:
         judge itself (option off, no belief input, or no policy chosen yet)."""
         if self.policy_models is None:
             return None
-        horizon = self.config.incumbent_horizon or self.config.horizon
+        horizon = self.config.incumbent_horizon or self.horizon
         return self.rollout_engine(policy, horizon, device, self.policy_models)
 
     def last_episode_return(self, horizon: int) -> tuple[Tensor, float] | None:
@@ -458,11 +471,11 @@ class WorldModel:
     def sample_start_states(self, num: int, generator: torch.Generator) -> Tensor:
         """``(num, S)`` start states of imagined rollouts: draws of the reset distribution
         (Algorithm 2, line 2), of which a fraction ``config.visited_starts`` are replaced by
-        states the policy visited in its real episodes (random episodes excluded) at step H or
-        later: the states that reset starts do not reach within the horizon. Until a policy
-        episode lasts past H, every start is a reset draw."""
+        states the policy visited in its real episodes (random episodes excluded) at step H
+        (:attr:`horizon`) or later: the states that reset starts do not reach within the
+        horizon. Until a policy episode lasts past H, every start is a reset draw."""
         c = self.config
-        late = [o[c.horizon :] for o in self.data["obs"][c.random_episodes :]]
+        late = [o[self.horizon :] for o in self.data["obs"][c.random_episodes :]]
         policy_obs = [o for o in late if len(o)]
         n_visited = round(num * c.visited_starts) if policy_obs else 0
         n_init = num - n_visited

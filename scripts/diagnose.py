@@ -125,12 +125,11 @@ def main() -> int:
     c = agent.config
     # the policy's belief input reads the fit it was chosen under (config.incumbent_own_fit)
     inputs = agent.world.policy_models
+    horizon = agent.world.horizon  # the next epoch's (BPSConfig.horizon_max)
     engine_h = agent.world.rollout_engine(
-        agent.policy, c.horizon, agent.device, inputs, optimistic=False
+        agent.policy, horizon, agent.device, inputs, optimistic=False
     )
-    print(
-        f"{agent.task.env_id}, after {agent.num_episodes} episodes, H={c.horizon}, gamma={c.gamma}"
-    )
+    print(f"{agent.task.env_id}, after {agent.num_episodes} episodes, H={horizon}, gamma={c.gamma}")
     print(
         "| eval seed | real return | real first-H (disc.) | imagined first-H (disc.) | "
         "imagined whole episode | real whole episode (disc.) |"
@@ -152,7 +151,7 @@ def main() -> int:
         im_t = float(
             engine_t.evaluate(theta, s0, engine_t.draw_noise(args.particles, gen)).returns[0]
         )
-        H = min(c.horizon, T)
+        H = min(horizon, T)
         row = (
             seed,
             ep.total_return,
@@ -251,7 +250,7 @@ def imagined_ends(
     evaluation episodes and its imagined particles from the same start states over the whole
     episode's decisions, under this agent's models (``model_checks.imagined_ends``)."""
     c = agent.config
-    T = episode_decisions(c, time_limit_of(agent.env)) or c.incumbent_horizon or c.horizon
+    T = episode_decisions(c, time_limit_of(agent.env)) or c.incumbent_horizon or agent.world.horizon
     engine = agent.world.rollout_engine(
         agent.policy, T, agent.device, agent.world.policy_models, optimistic=False
     )

@@ -90,6 +90,7 @@ class _ShiftEngine:
     ending near (3, 3). Records each generation's starts, best candidate and end states."""
 
     device = torch.device("cpu")
+    horizon = 3  # the config's H: the search takes H from the engine it is given
 
     def __init__(self) -> None:
         self.starts: list[torch.Tensor] = []
