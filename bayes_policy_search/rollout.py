@@ -42,10 +42,10 @@ class RolloutNoise:
 class RolloutResult:
     returns: Tensor  # (C,) mean discounted return over particles
     particle_returns: Tensor  # (C, P)
-    states: Tensor | None = None  # (C, P, H + 1, S) when record=True
+    states: Tensor | None = None  # (C, P, H + 1, S) when record=True; an ended particle stays put
     actions: Tensor | None = None  # (C, P, H, A)
     rewards: Tensor | None = None  # (C, P, H)
-    end_states: Tensor | None = None  # (C, P, S) the states after the H steps
+    end_states: Tensor | None = None  # (C, P, S) the states after the H steps (or at the end)
     alive: Tensor | None = None  # (C, P) bool: not ended (termination, boundary) after H steps
     float64_rerun: bool = False  # the float32 history was not trusted: computed in float64
 
@@ -324,6 +324,10 @@ class RolloutEngine:
             s_next = self.dynamics.outputs(x, self.dynamics.ungrouped(y))
             if low is not None:
                 s_next = torch.clamp(s_next, low, high)
+            if alive is not None:  # an ended particle stays where it ended: past the
+                # end its state is no one's, and off the data a model with a linear part
+                # (config.linear_features) would carry it to inf
+                s_next = torch.where(alive[:, None] > 0, s_next, s)
             # reward
             if rew is not None:
                 xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)

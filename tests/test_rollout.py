@@ -501,6 +501,17 @@ def test_float32_history_falls_back_to_float64_far_from_the_data():
         assert near.float64_rerun == rerun
 
 
+def _frozen_after_end(free_states, alive):
+    """The states ``(C, P, H + 1, S)`` of particles that stay where they ended: a slow loop
+    over steps, ``alive (C, P, H)`` 1 where the particle was running at the start of step t;
+    while running they are the free trajectories (particles do not interact)."""
+    want = free_states.clone()
+    for t in range(alive.shape[-1]):
+        stopped = alive[..., t] == 0
+        want[:, :, t + 1][stopped] = want[:, :, t][stopped]
+    return want
+
+
 def test_terminal_fn_ends_the_reward_of_a_particle_after_its_terminating_step():
     dyn, rew = _fitted_models()
     policy = _policy(0)
@@ -517,10 +528,10 @@ def test_terminal_fn_ends_the_reward_of_a_particle_after_its_terminating_step():
         noise = eng.draw_noise(6, torch.Generator().manual_seed(6))
         res[fn] = eng.evaluate(th, s0, noise, record=True)
     free, ended = res[None], res[done]
-    torch.testing.assert_close(ended.states, free.states)  # the same imagined trajectories
     term = done(None, None, free.states[:, :, 1:])  # (C, P, H): did step t end the episode?
     alive = torch.cumprod(torch.cat([torch.ones_like(term[..., :1]), ~term[..., :-1]], -1), -1)
     assert term.any() and not alive.all()
+    torch.testing.assert_close(ended.states, _frozen_after_end(free.states, alive))
     torch.testing.assert_close(ended.rewards, free.rewards * alive)
     assert free.alive.all() and torch.equal(ended.alive, ~term.any(-1))  # after the H steps
     for res in (free, ended):  # every evaluation returns where its particles ended
@@ -554,9 +565,9 @@ def test_boundary_fn_ends_a_particle_after_the_step_that_reaches_it_without_a_bo
         noise = eng.draw_noise(6, torch.Generator().manual_seed(8))
         res[name] = eng.evaluate(th, s0, noise, record=True)
     free_r, walled_r = res["free"], res["walled"]
-    torch.testing.assert_close(walled_r.states, free_r.states)
     hit = wall(None, None, free_r.states[:, :, 1:])  # (C, P, H)
     alive = torch.cumprod(torch.cat([torch.ones_like(hit[..., :1]), ~hit[..., :-1]], -1), -1)
     assert hit.any() and not alive.all() and alive[..., 0].all()
+    torch.testing.assert_close(walled_r.states, _frozen_after_end(free_r.states, alive))
     torch.testing.assert_close(walled_r.rewards, free_r.rewards * alive)  # and no bonus
     assert torch.equal(walled_r.alive, ~hit.any(-1))
