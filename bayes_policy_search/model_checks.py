@@ -1,8 +1,10 @@
 """What the fitted world model says about a real episode: its one-step errors and imagined
 replays of the episode's logged actions (thesis Figs 4.3/4.4, the dashboards and
-``scripts/diagnose.py``)."""
+``scripts/diagnose.py``), and how fits on fewer episodes predict the next."""
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import torch
@@ -110,3 +112,37 @@ def imagined_ends(
         cause[hit & (first <= T)] = name
         lasted = np.minimum(lasted, first)
     return np.minimum(lasted, T), cause
+
+
+def held_out_errors(world: WorldModel, **changes: Any) -> list[dict[str, float]]:
+    """How well the world's own fit, on fewer episodes, predicts the next one: for k = 1 ..
+    n - 1, a fresh world of the same config with ``changes`` (``BPSConfig`` fields, say
+    ``linear_features=True``) and the same seeds is fitted on episodes 1..k as the agent fits
+    it (``WorldModel.fit``, but from the initial hyperparameters, where the agent's fits
+    warm-start from the last), and scored on episode k + 1 by :func:`one_step_error`. One
+    row per k: ``k``, ``transitions`` fitted on, ``relative_rmse`` (each state coordinate's
+    RMSE over the sd of its one-step change in episode k + 1, averaged over coordinates: raw
+    units weight the fast ones), and the one-step scalars."""
+    rows = []
+    config = world.config.replace(**changes)
+    for k in range(1, world.num_episodes):
+        fresh = WorldModel(
+            world.state_dim, world.action_dim, config, world.seeds,
+            reward_fn=world.reward_fn, terminal_fn=world.terminal_fn,
+            boundary_fn=world.boundary_fn, start_state_fn=world.start_state_fn,
+            state_low=world.state_low, state_high=world.state_high,
+        )  # fmt: skip
+        for key, episodes in world.data.items():
+            fresh.data[key] = [e.copy() for e in episodes[:k]]
+        fresh.step_env_steps = [e.copy() for e in world.step_env_steps[:k]]
+        fresh.fit()
+        obs, act, rew, nxt = (world.data[key][k] for key in ("obs", "act", "rew", "next"))
+        ep = Episode(float(rew.sum()), len(rew), obs, act, rew, nxt, terminated=False)
+        n = sum(len(r) for r in fresh.data["rew"])
+        out = one_step_error(fresh, ep)
+        change_sd = np.maximum((nxt - obs).std(0), 1e-12)  # each coordinate's own scale
+        rmse = np.array([out[f"model/dynamics_rmse/{i}"] for i in range(world.state_dim)])
+        rows.append(
+            {"k": k, "transitions": n, "relative_rmse": float((rmse / change_sd).mean()), **out}
+        )
+    return rows

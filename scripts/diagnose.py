@@ -34,6 +34,13 @@ its boundary (a rail's end) ended them. Particles that end far sooner than the r
 judge the policy in a world harsher than the real one; ``--imagined-noise`` (any mode that
 imagines) overrides the checkpoint's ``imagined_noise`` to compare.
 
+    python scripts/diagnose.py RUN/agent.pt --held-out
+
+refits the models on the first k real episodes, for each k, and scores each fit's one-step
+predictions of episode k + 1 (RMSE in raw units, NLL in normalised units), under the
+checkpoint's dynamics kernel and under the same with ``linear_features`` switched the other
+way (SE against SE + linear): which kernel the checkpoint's own data favour, held out.
+
     python scripts/diagnose.py RUN/agent.pt --reward-at=1,0,0,0 --reward-at=-1,0,0,0
 
 prints what the learned reward model predicts at each input (``s, a``, or ``s, a, s'`` where
@@ -81,6 +88,11 @@ def main() -> int:
         help="how long the policy's imagined particles last against its real episodes",
     )
     mode.add_argument(
+        "--held-out",
+        action="store_true",
+        help="fits on the first k episodes scored on episode k + 1, SE against SE + linear",
+    )
+    mode.add_argument(
         "--reward-at",
         action="append",
         metavar="X",
@@ -93,23 +105,27 @@ def main() -> int:
         help="imagine with this BPSConfig.imagined_noise instead of the checkpoint's",
     )
     args = p.parse_args()
-    if args.episode_ends is not None or args.reward_at is not None:
-        for flag in ("episodes", "particles"):
+    if args.episode_ends is not None or args.reward_at is not None or args.held_out:
+        for flag in ("episodes", "particles", "imagined_noise"):
             if getattr(args, flag) is not None:
-                p.error(f"--{flag} has no use with --episode-ends or --reward-at; drop it")
+                p.error(
+                    f"--{flag.replace('_', '-')} has no use with --episode-ends, --reward-at "
+                    "or --held-out; drop it"
+                )
     args.episodes = 10 if args.episodes is None else args.episodes
     args.particles = 50 if args.particles is None else args.particles
     torch.set_num_threads(args.threads)
     agent = BayesPolicySearchAgent.load(args.checkpoint)
     if args.imagined_noise is not None:
-        if args.episode_ends is not None or args.reward_at is not None:
-            p.error("--imagined-noise has no use with --episode-ends or --reward-at; drop it")
         agent.config = agent.world.config = agent.config.replace(imagined_noise=args.imagined_noise)
     if args.episode_ends is not None:
         episode_ends(agent, args.episode_ends)
         return 0
     if args.reward_at is not None:
         reward_at(agent, [_floats(x) for x in args.reward_at])
+        return 0
+    if args.held_out:
+        held_out(agent)
         return 0
     if not agent.world.fitted:
         raise SystemExit(
@@ -219,6 +235,43 @@ def reward_at(
     rows = [(float(m), float(v) ** 0.5) for m, v in zip(mean[:, 0], var[:, 0])]
     for point, (m, sd) in zip(points, rows):
         print(f"| {', '.join(f'{v:g}' for v in point)} | {m:.3f} | {sd:.3f} |")
+    return rows
+
+
+def held_out(agent: BayesPolicySearchAgent) -> dict[bool, list[dict[str, float]]]:
+    """Print, and return by ``linear_features``, the rows of ``model_checks.held_out_errors``
+    under the checkpoint's dynamics kernel and under the same with its linear part switched."""
+    if agent.num_episodes < 2:
+        raise SystemExit("diagnose: --held-out needs a checkpoint with at least 2 real episodes")
+    own = agent.config.linear_features
+    rows = {
+        lin: model_checks.held_out_errors(agent.world, linear_features=lin)
+        for lin in (own, not own)
+    }
+    print(
+        f"{agent.task.env_id}: the models fitted on episodes 1..k, scored on episode k + 1 "
+        f"(one-step; the checkpoint's kernel is {'SE + linear' if own else 'SE'})"
+    )
+    print(
+        "| k | fitted on | next episode | relative RMSE: SE, SE + linear | RMSE: SE, SE + linear "
+        "| NLL: SE, SE + linear |"
+    )
+    print("|---|---|---|---|---|---|")
+    steps = [len(r) for r in agent.world.data["rew"]]
+    for se, lin in zip(rows[False], rows[True]):
+        cells = [
+            f"{se[key]:.{digits}f}, {lin[key]:.{digits}f}"
+            for key, digits in (
+                ("relative_rmse", 3),
+                ("model/dynamics_one_step_rmse", 4),
+                ("model/dynamics_one_step_nll", 2),
+            )
+        ]
+        print(
+            f"| {se['k']} | {se['transitions']} | {steps[se['k']]} steps | "
+            + " | ".join(cells)
+            + " |"
+        )
     return rows
 
 

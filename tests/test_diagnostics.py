@@ -381,3 +381,38 @@ def test_imagined_ends_equals_a_step_by_step_loop(termination, boundary):
                 break
         assert (int(lasted[p]), cause[p]) == (want, why)
     assert len(set(cause)) >= 2  # the draws end particles in more than one way
+
+
+def test_diagnose_held_out_refits_as_the_agent_did_and_switches_the_linear_part(
+    capsys, two_episode_agent
+):
+    diagnose = _load_diagnose_script()
+    agent = two_episode_agent
+    rows = diagnose.held_out(agent)
+    out = capsys.readouterr().out
+    n1, n2 = (len(r) for r in agent.world.data["rew"])
+    assert "the checkpoint's kernel is SE)" in out and f"\n| 1 | {n1} | {n2} steps |" in out
+    assert agent.num_episodes == 2 and not agent.config.linear_features  # the agent untouched
+    se, lin = rows[False], rows[True]
+    assert [r["k"] for r in se] == [r["k"] for r in lin] == [1]
+    assert se[0]["transitions"] == lin[0]["transitions"] == n1
+    # k = 1 under the agent's own config is the agent's own first fit, from the same initial
+    # hyperparameters, scored on episode 2 as the agent logged it before refitting
+    logged = next(h for h in agent.history if h["episode"] == 2)
+    for key in ("model/dynamics_one_step_rmse", "model/dynamics_one_step_nll"):
+        assert se[0][key] == pytest.approx(logged[key], rel=1e-9)
+    assert lin[0]["model/dynamics_one_step_rmse"] != se[0]["model/dynamics_one_step_rmse"]
+    obs, nxt = agent.world.data["obs"][1], agent.world.data["next"][1]
+    by_hand = np.mean(
+        [se[0][f"model/dynamics_rmse/{i}"] / (nxt - obs)[:, i].std() for i in range(3)]
+    )
+    assert se[0]["relative_rmse"] == pytest.approx(by_hand)
+
+
+def test_diagnose_held_out_needs_two_episodes():
+    from agents import BayesPolicySearchAgent
+
+    diagnose = _load_diagnose_script()
+    agent = BayesPolicySearchAgent("Pendulum-v1", _two_episode_config(), seed=0).learn(1)
+    with pytest.raises(SystemExit, match="at least 2 real episodes"):
+        diagnose.held_out(agent)
