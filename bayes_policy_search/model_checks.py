@@ -125,6 +125,12 @@ def held_out_errors(world: WorldModel, **changes: Any) -> list[dict[str, float]]
     units weight the fast ones), and the one-step scalars."""
     rows = []
     config = world.config.replace(**changes)
+    if config.variance_recalibration is not None:
+        raise ValueError(
+            "held_out_errors: variance_recalibration tempers each fit by scales from the fits "
+            "before it, which one fresh fit on k episodes does not have; pass "
+            "variance_recalibration=None to score the untempered fits"
+        )
     for k in range(1, world.num_episodes):
         fresh = WorldModel(
             world.state_dim, world.action_dim, config, world.seeds,

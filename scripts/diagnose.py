@@ -243,6 +243,11 @@ def held_out(agent: BayesPolicySearchAgent) -> dict[bool, list[dict[str, float]]
     under the checkpoint's dynamics kernel and under the same with its linear part switched."""
     if agent.num_episodes < 2:
         raise SystemExit("diagnose: --held-out needs a checkpoint with at least 2 real episodes")
+    if agent.config.variance_recalibration is not None:
+        raise SystemExit(
+            "diagnose: --held-out refits from scratch, without the variance_recalibration "
+            "scales this agent's fits were tempered by; it cannot score them as the agent fitted"
+        )
     own = agent.config.linear_features
     rows = {
         lin: model_checks.held_out_errors(agent.world, linear_features=lin)

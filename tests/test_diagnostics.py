@@ -416,3 +416,10 @@ def test_diagnose_held_out_needs_two_episodes():
     agent = BayesPolicySearchAgent("Pendulum-v1", _two_episode_config(), seed=0).learn(1)
     with pytest.raises(SystemExit, match="at least 2 real episodes"):
         diagnose.held_out(agent)
+
+
+def test_held_out_errors_refuses_a_recalibrated_fit_it_cannot_reproduce(two_episode_agent):
+    from bayes_policy_search.model_checks import held_out_errors
+
+    with pytest.raises(ValueError, match="variance_recalibration=None"):
+        held_out_errors(two_episode_agent.world, variance_recalibration=30)
