@@ -152,3 +152,56 @@ def held_out_errors(world: WorldModel, **changes: Any) -> list[dict[str, float]]
             {"k": k, "transitions": n, "relative_rmse": float((rmse / change_sd).mean()), **out}
         )
     return rows
+
+
+def fitness_agreement(
+    world: WorldModel,
+    policy: Any,
+    theta: Tensor,
+    *,
+    popsize: int,
+    sigma: float,
+    particles: int,
+    draws: int,
+    generator: torch.Generator,
+) -> dict[str, float]:
+    """How far one CMA-ES generation's fitness ranks its candidates by the policies rather
+    than by its Monte Carlo draw. ``popsize`` candidates ``theta + sigma N(0, I)`` (a first
+    generation around ``theta``, before any adaptation) are scored by the world's fitness
+    engine (:meth:`WorldModel.search_engines`, this epoch's H) on ``draws`` independent draws
+    of ``particles`` start states (:meth:`WorldModel.sample_start_states`) and noise, each
+    draw shared by all candidates as ``fitness_draws = "generation"`` shares it. Returns
+    ``rank_agreement``, the mean over pairs of draws of the Spearman correlation of the two
+    rankings (1: the draw does not change the ranking; 0: the ranking is the draw's);
+    ``noise_sd``, a candidate's sd between draws once each draw's shift common to all
+    candidates is removed; ``signal_sd``, the sd over candidates of their expected fitness
+    (the variance of their mean over draws less its noise share, ``noise_sd^2 / draws``); and
+    ``mean_fitness``."""
+    if draws < 2 or popsize < 2 or particles < 1:
+        raise ValueError(
+            f"fitness_agreement needs draws >= 2, popsize >= 2 and particles >= 1, received "
+            f"{draws}, {popsize}, {particles}"
+        )
+    engine, _ = world.search_engines(policy)
+    theta = torch.as_tensor(theta, dtype=torch.float64).reshape(1, -1)
+    eps = torch.randn(popsize, theta.shape[1], generator=generator, dtype=torch.float64)
+    thetas = theta + sigma * eps
+    returns = []
+    for _ in range(draws):
+        s0 = world.sample_start_states(particles, generator)
+        returns.append(engine.evaluate(thetas, s0, engine.draw_noise(particles, generator)).returns)
+    R = torch.stack(returns).to(torch.float64)  # (draws, popsize)
+    ranks = R.argsort(1).argsort(1).to(torch.float64)
+    ranks = ranks - ranks.mean(1, keepdim=True)
+    unit = ranks / ranks.norm(dim=1, keepdim=True)
+    corr = unit @ unit.T
+    pairs = corr[torch.triu_indices(draws, draws, 1).unbind()]
+    residual = R - R.mean(1, keepdim=True)
+    noise_var = residual.var(0).mean()
+    signal_var = (R.mean(0).var() - noise_var / draws).clamp_min(0.0)
+    return {
+        "rank_agreement": float(pairs.mean()),
+        "noise_sd": float(noise_var.sqrt()),
+        "signal_sd": float(signal_var.sqrt()),
+        "mean_fitness": float(R.mean()),
+    }

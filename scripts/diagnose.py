@@ -41,6 +41,14 @@ predictions of episode k + 1 (RMSE in raw units, NLL in normalised units), under
 checkpoint's dynamics kernel and under the same with ``linear_features`` switched the other
 way (SE against SE + linear): which kernel the checkpoint's own data favour, held out.
 
+    python scripts/diagnose.py RUN/agent.pt --fitness-noise 7 14 21
+
+scores one CMA-ES generation of candidates around the checkpoint's policy (its popsize, at
+``sigma0``) under its fit, on 10 independent draws of start states and noise at each particle
+count, and prints how well two draws agree on the ranking of the candidates (mean Spearman
+correlation), beside the sd of the candidates' expected fitness and of the draw's noise. Near
+0 the search selects by the draw, not by the policies, and more particles are what it lacks.
+
     python scripts/diagnose.py RUN/agent.pt --reward-at=1,0,0,0 --reward-at=-1,0,0,0
 
 prints what the learned reward model predicts at each input (``s, a``, or ``s, a, s'`` where
@@ -57,6 +65,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -93,6 +102,14 @@ def main() -> int:
         help="fits on the first k episodes scored on episode k + 1, SE against SE + linear",
     )
     mode.add_argument(
+        "--fitness-noise",
+        type=int,
+        nargs="*",
+        metavar="P",
+        help="how far one generation's fitness ranks its candidates by the draw, at these "
+        "particle counts (default: the checkpoint's)",
+    )
+    mode.add_argument(
         "--reward-at",
         action="append",
         metavar="X",
@@ -105,12 +122,13 @@ def main() -> int:
         help="imagine with this BPSConfig.imagined_noise instead of the checkpoint's",
     )
     args = p.parse_args()
-    if args.episode_ends is not None or args.reward_at is not None or args.held_out:
+    fixed = (args.episode_ends, args.reward_at, args.fitness_noise)
+    if any(v is not None for v in fixed) or args.held_out:
         for flag in ("episodes", "particles", "imagined_noise"):
             if getattr(args, flag) is not None:
                 p.error(
-                    f"--{flag.replace('_', '-')} has no use with --episode-ends, --reward-at "
-                    "or --held-out; drop it"
+                    f"--{flag.replace('_', '-')} has no use with --episode-ends, --reward-at, "
+                    "--held-out or --fitness-noise; drop it"
                 )
     args.episodes = 10 if args.episodes is None else args.episodes
     args.particles = 50 if args.particles is None else args.particles
@@ -132,6 +150,9 @@ def main() -> int:
             f"diagnose: {args.checkpoint} was saved before its models were fitted (after the "
             "random episode only); give a checkpoint saved after a policy episode"
         )
+    if args.fitness_noise is not None:
+        fitness_noise(agent, args.fitness_noise or [agent.config.particles])
+        return 0
     if args.policy_of is not None:
         judge_other_policy(agent, BayesPolicySearchAgent.load(args.policy_of), args)
         return 0
@@ -277,6 +298,47 @@ def held_out(agent: BayesPolicySearchAgent) -> dict[bool, list[dict[str, float]]
             + " | ".join(cells)
             + " |"
         )
+    return rows
+
+
+FITNESS_DRAWS = 10
+"""--fitness-noise: independent draws per particle count"""
+
+
+def fitness_noise(agent: BayesPolicySearchAgent, particles: list[int]) -> list[dict[str, float]]:
+    """Print, and return per particle count, ``model_checks.fitness_agreement`` for the
+    checkpoint's fit and policy: its popsize candidates around the policy at ``sigma0``, on
+    FITNESS_DRAWS draws each."""
+    if any(n < 1 for n in particles):
+        raise SystemExit(
+            f"diagnose: --fitness-noise particle counts must be >= 1, received {particles}"
+        )
+    c = agent.config
+    print(
+        f"{agent.task.env_id}: {c.cmaes.popsize} candidates around the checkpoint's policy "
+        f"(sigma {c.cmaes.sigma0}), H = {agent.world.horizon}, each on {FITNESS_DRAWS} draws of "
+        "start states and noise shared by the candidates"
+    )
+    print(
+        "| particles | rank agreement between draws | signal sd | noise sd | mean fitness "
+        "| s / draw |"
+    )
+    print("|---|---|---|---|---|---|")
+    rows = []
+    for n in particles:
+        gen = torch.Generator().manual_seed(0)
+        t0 = time.perf_counter()
+        row = model_checks.fitness_agreement(
+            agent.world, agent.policy, agent.policy.get_flat().detach(),
+            popsize=c.cmaes.popsize, sigma=c.cmaes.sigma0, particles=n,
+            draws=FITNESS_DRAWS, generator=gen,
+        )  # fmt: skip
+        seconds = (time.perf_counter() - t0) / FITNESS_DRAWS
+        print(
+            f"| {n} | {row['rank_agreement']:.2f} | {row['signal_sd']:.1f} | "
+            f"{row['noise_sd']:.1f} | {row['mean_fitness']:.1f} | {seconds:.2f} |"
+        )
+        rows.append(row)
     return rows
 
 

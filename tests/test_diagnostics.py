@@ -346,6 +346,7 @@ def test_diagnose_main_runs_one_mode_and_refuses_flags_it_would_ignore(
         (["--reward-at=1,0,0,0", "--policy-of", str(ckpt)], "not allowed with argument"),
         (["--episode-ends", "1", "--episodes", "3"], "--episodes has no use with"),
         (["--reward-at=1,0,0,0", "--particles", "5"], "--particles has no use with"),
+        (["--fitness-noise", "4", "--particles", "5"], "--particles has no use with"),
     ]
     for argv, message in refused:
         code, out, err = main(str(ckpt), *argv)
@@ -423,3 +424,49 @@ def test_held_out_errors_refuses_a_recalibrated_fit_it_cannot_reproduce(two_epis
 
     with pytest.raises(ValueError, match="variance_recalibration=None"):
         held_out_errors(two_episode_agent.world, variance_recalibration=30)
+
+
+def test_fitness_agreement_equals_a_candidate_by_candidate_loop(two_episode_agent):
+    from bayes_policy_search.model_checks import fitness_agreement
+
+    agent = two_episode_agent
+    world, theta = agent.world, agent.policy.get_flat().detach()
+    kw = dict(popsize=5, sigma=0.7, particles=3, draws=4)
+    got = fitness_agreement(
+        world, agent.policy, theta, generator=torch.Generator().manual_seed(3), **kw
+    )
+    # the slow version: the same draws, each candidate on its own, Spearman by its formula
+    gen = torch.Generator().manual_seed(3)
+    engine, _ = world.search_engines(agent.policy)
+    eps = torch.randn(5, theta.numel(), generator=gen, dtype=torch.float64)
+    cands = [theta.to(torch.float64) + 0.7 * e for e in eps]
+    R = np.zeros((4, 5))
+    for d in range(4):
+        s0 = world.sample_start_states(3, gen)
+        noise = engine.draw_noise(3, gen)
+        for i, th in enumerate(cands):
+            R[d, i] = float(engine.evaluate(th.reshape(1, -1), s0, noise).returns[0])
+    ranks = R.argsort(1).argsort(1)
+    rho = [
+        1 - 6 * ((ranks[a] - ranks[b]) ** 2).sum() / (5 * (5**2 - 1))
+        for a in range(4)
+        for b in range(a + 1, 4)
+    ]
+    noise_var = np.mean([np.var(R[:, i] - R.mean(1), ddof=1) for i in range(5)])
+    signal_var = max(np.var(R.mean(0), ddof=1) - noise_var / 4, 0.0)
+    assert got["rank_agreement"] == pytest.approx(np.mean(rho))
+    assert got["noise_sd"] == pytest.approx(np.sqrt(noise_var), rel=1e-6)
+    assert got["signal_sd"] == pytest.approx(np.sqrt(signal_var), rel=1e-6, abs=1e-9)
+    assert got["mean_fitness"] == pytest.approx(R.mean(), rel=1e-9)
+    with pytest.raises(ValueError, match="draws >= 2"):
+        fitness_agreement(world, agent.policy, theta, generator=gen, **{**kw, "draws": 1})
+
+
+def test_diagnose_fitness_noise_prints_one_row_per_particle_count(capsys, two_episode_agent):
+    diagnose = _load_diagnose_script()
+    rows = diagnose.fitness_noise(two_episode_agent, [2, 3])
+    out = capsys.readouterr().out
+    assert len(rows) == 2 and "\n| 2 | " in out and "\n| 3 | " in out
+    assert all(-1.0 <= r["rank_agreement"] <= 1.0 for r in rows)
+    with pytest.raises(SystemExit, match="must be >= 1"):
+        diagnose.fitness_noise(two_episode_agent, [0])
