@@ -65,7 +65,8 @@ class BPSConfig:
     """cap on the env steps of a real episode (None: the env's own limit); a multiple of
     ``action_repeat``"""
     horizon: int = 35
-    """H, imagined steps per rollout (each ``action_repeat`` env steps)"""
+    """H, imagined steps per rollout (each ``action_repeat`` env steps); with ``horizon_max``
+    set (the double pendulum's default: 250), the shortest, which the horizon grows from"""
     horizon_max: int | None = None
     """None: every epoch's fitness horizon is ``horizon``. A number: each epoch's horizon is
     the longest real policy episode so far (decisions; random episodes excluded), clipped to
