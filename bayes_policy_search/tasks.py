@@ -387,8 +387,8 @@ THESIS_TASKS: dict[str, Task] = {
             # fitness horizon that grows with the longest real policy episode, clipped to
             # [150, 250] (horizon_max), so the search sees the drift to the rail once an
             # episode lasts past 150: on new seeds 12-19 reach 9100 by episode 10 on 5 / 8
-            # (the rule set before the rows), 7 / 10 with seeds 20-21, and stays through 12 on
-            # 5 / 10, against 0 / 2 on 12-13 at the settings before it and 1 / 4 on 12-15 with
+            # (the rule set before the rows), 8 / 12 with seeds 20-23, and stays through 12 on
+            # 6 / 12, against 0 / 2 on 12-13 at the settings before it and 1 / 4 on 12-15 with
             # the epistemic part alone (docs/findings.md; inverteddoublependulum_defaults_seeds_
             # 20_23, _epistemic_horizon_growth_seeds_12_15, _16_19, _epistemic_noise_seeds_12_15,
             # _defaults_seeds_10_13). Not measured on InvertedPendulum, whose early particles
