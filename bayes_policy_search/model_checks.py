@@ -170,7 +170,9 @@ def fitness_agreement(
     generation around ``theta``, before any adaptation) are scored by the world's fitness
     engine (:meth:`WorldModel.search_engines`, this epoch's H) on ``draws`` independent draws
     of ``particles`` start states (:meth:`WorldModel.sample_start_states`) and noise, each
-    draw shared by all candidates as ``fitness_draws = "generation"`` shares it. Returns
+    draw shared by all candidates as ``fitness_draws = "generation"`` shares it. Every start
+    is a fresh draw: a search's ``continued_starts`` particles, which go on from the previous
+    generation's best, are not reproduced (with them the search's draws differ). Returns
     ``rank_agreement``, the mean over pairs of draws of the Spearman correlation of the two
     rankings (1: the draw does not change the ranking; 0: the ranking is the draw's);
     ``noise_sd``, a candidate's sd between draws once each draw's shift common to all
