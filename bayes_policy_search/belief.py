@@ -58,6 +58,7 @@ import dataclasses
 import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -219,16 +220,25 @@ class TrackedPosterior:
         mean = torch.baddbmm(shift_m, x, lin_m).baddbmm_(cos, self.w0_amp)
         return Features(psi, mean)
 
-    def predict(self, feats: Features) -> Prediction:
+    def predict(self, feats: Features, active: Tensor | None = None) -> Prediction:
         """Predictive at ``feats`` under each particle's posterior (thesis 3.1: mean
-        ``phi^T w_t``, variance ``noise_var (1 + phi^T A_t^-1 phi)``)."""
+        ``phi^T w_t``, variance ``noise_var (1 + phi^T A_t^-1 phi)``).
+
+        ``active (B,)`` bool, or None for all: the particles whose prediction will be read.
+        The others (imagined episodes that have ended) get some finite prediction: the fused
+        kernel skips their history, the torch ops compute it anyway, and neither lets them
+        decide :attr:`float32_trusted`."""
         psi, mean = feats
+        if active is not None and active.shape != (self.batch,):
+            raise ValueError(f"active must be ({self.batch},) bool, received {tuple(active.shape)}")
         if self.fused and self.track and not psi.requires_grad:  # numba sees no autograd
-            return self._predict_fused(psi, mean)
+            return self._predict_fused(psi, mean, active)
         t = self.steps
         quad = torch.linalg.vector_norm(psi, dim=-1, dtype=torch.float64).square()
         if self.track and self.dtype != torch.float64:
-            self.max_prior_quad = torch.maximum(self.max_prior_quad, quad.max())
+            seen = quad if active is None else quad[:, active]
+            if seen.numel():
+                self.max_prior_quad = torch.maximum(self.max_prior_quad, seen.max())
         if t == 0:  # also tracking off: the fitted posterior for every particle
             return Prediction(mean, quad, psi.to(self.dtype))
         G, B, D = self.num_groups, self.batch, self.num_features
@@ -247,7 +257,7 @@ class TrackedPosterior:
         g = torch.baddbmm(psi, a, hist, alpha=-1.0)
         return Prediction(mean, quad, g.view(G, B, D))
 
-    def _predict_fused(self, psi: Tensor, mean: Tensor) -> Prediction:
+    def _predict_fused(self, psi: Tensor, mean: Tensor, active: Tensor | None) -> Prediction:
         """:meth:`predict` (tracking on) by :func:`kernels.history_step`: the same math, one
         pass over the history, the embedding's probe projections of ``g`` included."""
         G, B, D, M = self.num_groups, self.batch, self.num_features, self.num_targets
@@ -272,11 +282,14 @@ class TrackedPosterior:
             g = torch.empty(G, B, D, dtype=self.dtype, device=self.device)
         probes = self._probes64_t if self.probes is not None else torch.empty(G, 0, D, **kw64)
         pg = torch.empty(G, B, probes.shape[1], **kw64)
+        live = np.zeros(0, np.bool_)  # empty: every particle
+        if active is not None:
+            live = active.to(torch.bool).contiguous().numpy()
         max_quad0 = kernels.history_step(
             self.g_hist.view(N, H, D).numpy(), self.dinv2_hist.view(N, H).numpy(),
             self.zeta_hist.view(N, H, M).numpy(), t, psi.view(N, D).numpy(),
             mean.view(N, M).numpy(), quad.view(N).numpy(), g.view(N, D).numpy(),
-            probes.numpy(), pg.view(N, -1).numpy(), B,
+            probes.numpy(), pg.view(N, -1).numpy(), B, live,
         )  # fmt: skip
         if self.dtype != torch.float64:
             self.max_prior_quad = self.max_prior_quad.clamp_min(max_quad0)

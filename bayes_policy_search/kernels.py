@@ -39,14 +39,19 @@ AVAILABLE = numba is not None
 _FASTMATH = {"reassoc", "contract", "nsz"}
 
 
-def _history_step(hist, dinv2, zeta, t, psi, mean, quad, g, probes, pg, batch):  # pragma: no cover
-    """For each particle ``n`` of ``N = G * batch`` (group-major: group ``n // batch``), with
-    ``k_j = hist[n, j] . psi[n]`` and ``a_j = k_j dinv2[n, j]`` over ``j < t``:
+def _history_step(
+    hist, dinv2, zeta, t, psi, mean, quad, g, probes, pg, batch, active
+):  # pragma: no cover
+    """For each particle ``n`` of ``N = G * batch`` (group-major: group ``n // batch``, particle
+    ``n % batch``), with ``k_j = hist[n, j] . psi[n]`` and ``a_j = k_j dinv2[n, j]`` over ``j < t``:
 
         quad[n] = max(|psi[n]|^2 - sum_j k_j a_j, 0),   mean[n] += sum_j k_j zeta[n, j],
         g[n] = psi[n] - sum_j a_j hist[n, j],           pg[n] = probes[group] g[n],
 
-    and return ``max_n |psi[n]|^2``. All sums in float64; ``hist``, ``dinv2`` and ``g`` in the
+    and return ``max_n |psi[n]|^2`` over the active particles. ``active (batch,)`` bool, or
+    empty for all: an inactive particle (an imagined episode that has ended) skips its history,
+    as if it had none (``quad = |psi|^2``, ``mean`` unchanged, ``g = psi``): a finite
+    prediction that nothing reads. All sums in float64; ``hist``, ``dinv2`` and ``g`` in the
     history dtype, everything else float64. Shapes: ``hist (N, H, D)``, ``dinv2 (N, H)``,
     ``zeta (N, H, M)``, ``psi (N, D)``, ``mean (N, M)`` (updated in place), ``quad (N,)``,
     ``g (N, D)``, ``probes (G, E, D)``, ``pg (N, E)``; ``E = 0`` skips the probes.
@@ -54,17 +59,20 @@ def _history_step(hist, dinv2, zeta, t, psi, mean, quad, g, probes, pg, batch): 
     N, _, D = hist.shape
     M = zeta.shape[2]
     E = probes.shape[1]
+    every = active.shape[0] == 0
     gs = np.empty(D)  # g[n] in float64 while it is built
     max_quad0 = 0.0
     for n in range(N):
+        live = every or active[n % batch]
         p = psi[n]
         quad0 = 0.0
         for d in range(D):
             gs[d] = p[d]
             quad0 += p[d] * p[d]
-        max_quad0 = max(max_quad0, quad0)
+        if live:
+            max_quad0 = max(max_quad0, quad0)
         q = 0.0
-        for j in range(t):  # each row once: its dot product, then (still in L1) its axpy
+        for j in range(t if live else 0):  # each row once: its dot product, then its axpy
             row = hist[n, j]
             k = 0.0
             for d in range(D):
@@ -133,6 +141,7 @@ def warm_up() -> None:
             history_step(
                 hist, np.zeros((2, 3), dtype), np.zeros((2, 3, 1)), 1, np.zeros((2, 2)),
                 np.zeros((2, 1)), np.zeros(2), g, np.zeros((1, 1, 2)), np.zeros((2, 1)), 2,
+                np.zeros(0, np.bool_),
             )  # fmt: skip
         for k in (0, 1):  # without and with the embedding statistics
             observe_step(

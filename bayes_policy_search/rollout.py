@@ -317,8 +317,11 @@ class RolloutEngine:
                     f"forward"
                 )
             x = torch.cat([s, a], dim=-1)
+            # the particles still running: an ended one's prediction is read by no one (its
+            # state stays put, its reward is 0), so the fused kernel skips its history
+            live = None if alive is None else alive > 0
             # dynamics: predict, sample s' from the predictive, BayesUpdate (thesis eq. 3.3)
-            pred = dyn.predict(dyn.features(x))
+            pred = dyn.predict(dyn.features(x), live)
             y = dyn.sample(pred, dyn_eps[t], self.aleatoric)
             dyn.observe(pred, y)
             s_next = self.dynamics.outputs(x, self.dynamics.ungrouped(y))
@@ -331,7 +334,7 @@ class RolloutEngine:
             # reward
             if rew is not None:
                 xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
-                pred_r = rew.predict(rew.features(xr))
+                pred_r = rew.predict(rew.features(xr), live)
                 y_r = pred_r.mean
                 if self.sample_reward:
                     y_r = rew.sample(pred_r, rew_eps[t], self.aleatoric)
@@ -357,7 +360,7 @@ class RolloutEngine:
                 if self.boundary_fn is not None:  # at a wall: this step's reward, then none
                     alive = alive * torch.logical_not(self.boundary_fn(s, a, s_next))
             if inputs is not beliefs:
-                self._observe_inputs(inputs, x, s_next)
+                self._observe_inputs(inputs, x, s_next, live)
             total += self.discounts[t] * r
             if record:
                 states.append(s_next.reshape(C, P, -1))
@@ -387,18 +390,20 @@ class RolloutEngine:
         sd = var.sqrt().squeeze(0) * self.reward_model.y_std.to(var)
         return torch.minimum(beta * sd, cap - r).clamp_min(0.0)
 
-    def _observe_inputs(self, inputs: list[TrackedPosterior], x: Tensor, s_next: Tensor) -> None:
+    def _observe_inputs(
+        self, inputs: list[TrackedPosterior], x: Tensor, s_next: Tensor, live: Tensor | None
+    ) -> None:
         """BayesUpdate of the input models' posteriors with the imagined transition
         ``x = [s, a] -> s_next``, as a real episode's belief under those models would take
         it (``WorldModel.observe``). The reward posterior takes its own prediction (zero
         residual): only its covariance enters the embedding."""
         assert self.input_models is not None
         dyn = self.input_models[0]
-        pred = inputs[0].predict(inputs[0].features(x))
+        pred = inputs[0].predict(inputs[0].features(x), live)
         inputs[0].observe(pred, dyn.grouped(dyn.targets(x, s_next)))
         if len(inputs) > 1:
             xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
-            pred_r = inputs[1].predict(inputs[1].features(xr))
+            pred_r = inputs[1].predict(inputs[1].features(xr), live)
             inputs[1].observe(pred_r, pred_r.mean)
 
 

@@ -10,6 +10,8 @@
     python scripts/bench.py pilco --threads 1        # PILCO's exact GP: time against data size
     python scripts/bench.py workers --threads 1      # a generation over 2 processes vs 1
     python scripts/bench.py quickstart --repeats 3   # the README's quickstart, wall seconds
+    python scripts/bench.py ended --threads 1 --envs InvertedPendulumBulletEnv-v0
+                                                     # skipping ended particles' histories
     python scripts/bench.py report                   # BENCHMARKS.md from results/bench/*.md
 
 ``generation`` times the fitness of one CMA-ES population on models fitted to one random
@@ -593,6 +595,77 @@ def bench_reward(args: argparse.Namespace) -> None:
             )
 
 
+def bench_ended(args: argparse.Namespace) -> None:
+    """One CMA-ES generation (thesis settings, belief tracking on) on a task whose imagined
+    episodes end (the PyBullet pendulums' termination and rail ends), with the fused kernel
+    skipping the histories of ended particles against computing every one (the kernel before
+    the skip: ``TrackedPosterior.predict`` without ``active``), the same thetas, start states
+    and noise, interleaved. Models fitted on the first random episode and a population of
+    random weights: the regime of the first searches, whose candidates fall soonest; the
+    share skipped is printed beside it (history rows a kernel call skipped over those it
+    would have read)."""
+    from unittest import mock
+
+    from bayes_policy_search import kernels
+    from bayes_policy_search.belief import TrackedPosterior
+
+    kernels.warm_up()
+    predict, step = TrackedPosterior.predict, kernels.history_step
+    rows = {"read": 0, "skipped": 0}
+
+    def every(self, feats, active=None):  # every particle's history, ended or not
+        return predict(self, feats)
+
+    def counting(hist, dinv2, zeta, t, psi, *rest):
+        active, batch = rest[-1], rest[-2]
+        off = int((~active).sum()) * (hist.shape[0] // batch) if len(active) else 0
+        rows["read"] += t * (hist.shape[0] - off)
+        rows["skipped"] += t * off
+        return step(hist, dinv2, zeta, t, psi, *rest)
+
+    print(
+        "| env | C x P x H | particle-steps ended | history rows skipped | every history ms "
+        "| skipping ended ms | ratio | max fitness diff |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for env_id in args.envs:
+        with c_stdout_to_stderr():
+            agent, gen, thetas, s0 = fitted_population(env_id)
+        cfg = agent.config
+        C, P, H = cfg.cmaes.popsize, cfg.particles, cfg.horizon
+        eng = agent.world.rollout_engine(agent.policy, H, agent.device)
+        eng.kernel = "fused"
+        if eng.terminal_fn is None and eng.boundary_fn is None:
+            raise SystemExit(f"{env_id}: its imagined episodes never end; nothing to skip")
+        noise = eng.draw_noise(P, gen)
+        variants = {"every": mock.patch.object(TrackedPosterior, "predict", every),
+                    "skip": contextlib.nullcontext()}  # fmt: skip
+        times: dict[str, list[float]] = {k: [] for k in variants}
+        out = {}
+        for i in range(2 + args.repeats):  # two warm-up rounds, then interleaved
+            for k, ctx in variants.items():
+                with ctx:
+                    t0 = time.perf_counter()
+                    out[k] = eng.evaluate(thetas, s0, noise, record=i == 0)
+                    if i >= 2:
+                        times[k].append(time.perf_counter() - t0)
+                if i == 0 and k == "skip":
+                    rewards = out[k].rewards  # (C, P, H): 0 after the step that ended it
+        with mock.patch.object(kernels, "history_step", counting):
+            eng.evaluate(thetas, s0, noise)
+        # a particle has ended at step t if it ended before: its reward there and after is 0
+        ended_steps = (rewards.flip(-1).abs().cumsum(-1).flip(-1) == 0).double().mean().item()
+        skipped = rows["skipped"] / (rows["read"] + rows["skipped"])
+        rows.update(read=0, skipped=0)
+        ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+        diff = (out["every"].returns - out["skip"].returns).abs().max().item()
+        print(
+            f"| {env_id} | {C} x {P} x {H} | {100 * ended_steps:.0f}% | {100 * skipped:.0f}% | "
+            f"{ms['every']:.1f} | {ms['skip']:.1f} | {ms['every'] / ms['skip']:.2f}x | "
+            f"{diff:.1e} |"
+        )
+
+
 def bench_evaluation(args: argparse.Namespace) -> None:
     """The harness's 10 evaluation episodes (after every real episode), one after another vs
     in lockstep, for an agent fitted on one random episode (its random initial policy)."""
@@ -717,6 +790,11 @@ SECTIONS = [
     ("scaling", "Time against C x P, H and D (docs/scaling.png)", "scaling --threads 1"),
     ("workers", "One generation split over two processes", "workers --threads 1"),
     ("pilco", "PILCO: GP fit and policy objective against the data size", "pilco --threads 1"),
+    (
+        "ended",
+        "Ended imagined episodes: the fused kernel skips their histories",
+        "ended --threads 1 --envs InvertedPendulumBulletEnv-v0 InvertedDoublePendulumBulletEnv-v0",
+    ),
     ("quickstart", "The README's quickstart, wall time", "quickstart --repeats 3"),
 ]
 
@@ -807,6 +885,7 @@ def main() -> int:
             "pilco",
             "workers",
             "quickstart",
+            "ended",
         ],
     )
     p.add_argument("--threads", type=int, default=1)
@@ -831,6 +910,7 @@ def main() -> int:
         "pilco": bench_pilco,
         "workers": bench_workers,
         "quickstart": bench_quickstart,
+        "ended": bench_ended,
     }[args.what](args)
     return 0
 

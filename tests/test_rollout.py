@@ -3,6 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from bayes_policy_search import kernels
 from bayes_policy_search.belief import TrackedPosterior
 from bayes_policy_search.belief_embedding import BeliefEmbedding
 from bayes_policy_search.models import BLRRegressor, blr
@@ -370,6 +371,85 @@ def test_fused_kernel_equals_torch_ops_step_by_step(shared, dtype):
         assert tps["fused"].max_prior_quad.item() == pytest.approx(
             tps["torch"].max_prior_quad.item(), rel=1e-6
         )
+
+
+def test_fused_kernel_skips_the_history_of_inactive_particles_only():
+    # particles that are not active (ended imagined episodes) get the prediction of an empty
+    # history; the active ones get the torch ops' prediction; only the active ones decide
+    # max_prior_quad (float32_trusted)
+    dyn, _rew = _fitted_models()
+    emb = BeliefEmbedding([dyn], 3, torch.Generator().manual_seed(2))
+    B, T = 6, 5
+    tps = {
+        k: TrackedPosterior(dyn, B, capacity=T, dtype=torch.float32, kernel=k)
+        for k in ("fused", "torch")
+    }
+    fresh = TrackedPosterior(dyn, B, capacity=T, kernel="torch")  # no history: the fitted one
+    for tp in tps.values():
+        emb([tp])
+    g = torch.Generator().manual_seed(4)
+    active = torch.tensor([True, False, True, True, False, True])
+    for t in range(T):
+        x = torch.randn(B, S + A, generator=g, dtype=f64)
+        live = None if t < 2 else active
+        if live is not None:  # far off the data: a large |psi|^2 that only inactive ones see
+            x[~active] *= 30.0
+            far = tps["torch"].features(x).psi[:, ~active].square().sum(-1).max().item()
+        preds = {k: tp.predict(tp.features(x), live) for k, tp in tps.items()}
+        pf, pt = preds["fused"], preds["torch"]
+        on = slice(None) if live is None else active
+        for a, b in zip(pf[:3], pt[:3]):
+            torch.testing.assert_close(a[:, on], b[:, on], rtol=1e-4, atol=1e-5)
+        if live is not None:
+            p0 = fresh.predict(fresh.features(x))
+            for a, b in zip(pf[:3], p0[:3]):
+                torch.testing.assert_close(a[:, ~active], b[:, ~active].to(a), rtol=1e-6, atol=1e-6)
+        y = tps["torch"].sample(pt, torch.randn(pt.mean.shape, generator=g, dtype=f64))
+        for k, tp in tps.items():
+            tp.observe(preds[k], y)
+    assert tps["fused"].max_prior_quad.item() == pytest.approx(
+        tps["torch"].max_prior_quad.item(), rel=1e-6
+    )
+    assert tps["fused"].max_prior_quad.item() < far
+    with pytest.raises(ValueError, match="active must be"):
+        tps["torch"].predict(tps["torch"].features(x), active[:3])
+
+
+@pytest.mark.parametrize("belief_input", [True, False])
+def test_engine_with_ended_particles_fused_equals_torch(belief_input, monkeypatch):
+    # the engine passes the running particles to the fused kernel, which skips the ended
+    # ones' histories: every return, state and reward stays the torch path's
+    dyn, rew = _fitted_models()
+    policy = _policy(3 if belief_input else 0)
+    emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5)) if belief_input else None
+    g = torch.Generator().manual_seed(9)
+    th = torch.randn(3, policy.num_params, generator=g, dtype=f64)
+    s0 = torch.rand(6, S, generator=g, dtype=f64) * 2 - 1
+
+    def done(s, a, s_next):
+        return s_next[..., 0] > 0.3
+
+    skipped = []  # how many particles each fused call skipped
+    step = kernels.history_step
+
+    def counting(*args):
+        active = args[-1]
+        skipped.append(int((~active).sum()) if len(active) else 0)
+        return step(*args)
+
+    monkeypatch.setattr(kernels, "history_step", counting)
+    res = {}
+    for k in ("fused", "torch"):
+        eng = RolloutEngine(dyn, policy, horizon=10, gamma=0.9, reward_model=rew, embedding=emb,
+                            terminal_fn=done, kernel=k)  # fmt: skip
+        res[k] = eng.evaluate(th, s0, eng.draw_noise(6, torch.Generator().manual_seed(3)),
+                              record=True)  # fmt: skip
+    assert not res["torch"].alive.all() and res["torch"].alive.any()
+    torch.testing.assert_close(res["fused"].returns, res["torch"].returns, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(res["fused"].states, res["torch"].states, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(res["fused"].rewards, res["torch"].rewards, rtol=1e-10, atol=1e-10)
+    assert torch.equal(res["fused"].alive, res["torch"].alive)
+    assert max(skipped) > 0  # the ended particles were skipped
 
 
 def test_fused_kernel_two_predictions_before_an_update_keep_their_own_rows():
