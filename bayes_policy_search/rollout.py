@@ -94,6 +94,11 @@ class RolloutEngine:
             per-particle posteriors the embedding sees, tracked with the same imagined
             transitions as the simulating models' (``BPSConfig.incumbent_own_fit``: the fit a
             kept policy was chosen under); None: the simulating models' own posteriors.
+        skip_ended: spend nothing on particles that have ended (``terminal_fn``,
+            ``boundary_fn``): their features are not computed, the fused kernel skips their
+            histories, and a rollout whose particles have all ended stops (``record=False``).
+            What running particles do is the same up to round-off; False computes every
+            particle to the horizon (the reference; ``scripts/bench.py ended``).
     """
 
     def __init__(
@@ -120,6 +125,7 @@ class RolloutEngine:
         device: torch.device | str = "cpu",
         kernel: str = "auto",
         input_models: list[BLRRegressor] | None = None,
+        skip_ended: bool = True,
     ) -> None:
         if int(horizon) < 1:
             raise ValueError(f"horizon must be >= 1, received {horizon}")
@@ -181,6 +187,7 @@ class RolloutEngine:
         if input_models is not None:
             _check_input_models(input_models, dynamics, reward_model, embedding)
         self.input_models = None if input_models is None else list(input_models)
+        self.skip_ended = bool(skip_ended)
         self._float64_fallback = False
         # history buffers, reused from one evaluate to the next (one dict per tracked model)
         self._workspace: dict[str, dict] = _empty_workspace()
@@ -304,7 +311,10 @@ class RolloutEngine:
         if record:
             states = [s.reshape(C, P, -1)]
             actions, rewards = [], []
+        skip = alive is not None and self.skip_ended
         for t in range(H):
+            if skip and not record and not bool(alive.any()):
+                break  # every particle has ended: the steps left add nothing, move nothing
             e = None
             if self.embedding is not None:
                 e = self.embedding(inputs).reshape(C, P, -1).to(pdtype)
@@ -318,10 +328,11 @@ class RolloutEngine:
                 )
             x = torch.cat([s, a], dim=-1)
             # the particles still running: an ended one's prediction is read by no one (its
-            # state stays put, its reward is 0), so the fused kernel skips its history
-            live = None if alive is None else alive > 0
+            # state stays put, its reward is 0), so its features are not computed and the
+            # fused kernel skips its history
+            live = alive > 0 if skip else None
             # dynamics: predict, sample s' from the predictive, BayesUpdate (thesis eq. 3.3)
-            pred = dyn.predict(dyn.features(x), live)
+            pred = dyn.predict(dyn.features(x, live), live)
             y = dyn.sample(pred, dyn_eps[t], self.aleatoric)
             dyn.observe(pred, y)
             s_next = self.dynamics.outputs(x, self.dynamics.ungrouped(y))
@@ -334,7 +345,7 @@ class RolloutEngine:
             # reward
             if rew is not None:
                 xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
-                pred_r = rew.predict(rew.features(xr), live)
+                pred_r = rew.predict(rew.features(xr, live), live)
                 y_r = pred_r.mean
                 if self.sample_reward:
                     y_r = rew.sample(pred_r, rew_eps[t], self.aleatoric)
@@ -399,11 +410,11 @@ class RolloutEngine:
         residual): only its covariance enters the embedding."""
         assert self.input_models is not None
         dyn = self.input_models[0]
-        pred = inputs[0].predict(inputs[0].features(x), live)
+        pred = inputs[0].predict(inputs[0].features(x, live), live)
         inputs[0].observe(pred, dyn.grouped(dyn.targets(x, s_next)))
         if len(inputs) > 1:
             xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
-            pred_r = inputs[1].predict(inputs[1].features(xr), live)
+            pred_r = inputs[1].predict(inputs[1].features(xr, live), live)
             inputs[1].observe(pred_r, pred_r.mean)
 
 

@@ -597,34 +597,29 @@ def bench_reward(args: argparse.Namespace) -> None:
 
 def bench_ended(args: argparse.Namespace) -> None:
     """One CMA-ES generation (thesis settings, belief tracking on) on a task whose imagined
-    episodes end (the PyBullet pendulums' termination and rail ends), with the fused kernel
-    skipping the histories of ended particles against computing every one (the kernel before
-    the skip: ``TrackedPosterior.predict`` without ``active``), the same thetas, start states
-    and noise, interleaved. Models fitted on the first random episode and a population of
-    random weights: the regime of the first searches, whose candidates fall soonest; the
-    share skipped is printed beside it (history rows a kernel call skipped over those it
-    would have read)."""
+    episodes end (the PyBullet pendulums' termination and rail ends), with the engine spending
+    nothing on ended particles (``RolloutEngine.skip_ended``: no features, no history products,
+    and no steps once all have ended) against computing every particle to the horizon (the
+    engine before it), the same thetas, start states and noise, interleaved. Models fitted on
+    the first random episode and a population of random weights: the regime of the first
+    searches, whose candidates fall soonest. Printed beside it: the share of particle-steps
+    after the particle ended, and the history rows the fused kernel read against those it
+    reads for every particle."""
     from unittest import mock
 
     from bayes_policy_search import kernels
-    from bayes_policy_search.belief import TrackedPosterior
 
     kernels.warm_up()
-    predict, step = TrackedPosterior.predict, kernels.history_step
-    rows = {"read": 0, "skipped": 0}
-
-    def every(self, feats, active=None):  # every particle's history, ended or not
-        return predict(self, feats)
+    step = kernels.history_step
+    calls: list[tuple[int, int, int]] = []  # per kernel call: t, groups, running particles
 
     def counting(hist, dinv2, zeta, t, psi, *rest):
         active, batch = rest[-1], rest[-2]
-        off = int((~active).sum()) * (hist.shape[0] // batch) if len(active) else 0
-        rows["read"] += t * (hist.shape[0] - off)
-        rows["skipped"] += t * off
+        calls.append((t, hist.shape[0] // batch, int(active.sum()) if len(active) else batch))
         return step(hist, dinv2, zeta, t, psi, *rest)
 
     print(
-        "| env | C x P x H | particle-steps ended | history rows skipped | every history ms "
+        "| env | C x P x H | particle-steps ended | history rows read | every particle ms "
         "| skipping ended ms | ratio | max fitness diff |"
     )
     print("|---|---|---|---|---|---|---|---|")
@@ -638,31 +633,31 @@ def bench_ended(args: argparse.Namespace) -> None:
         if eng.terminal_fn is None and eng.boundary_fn is None:
             raise SystemExit(f"{env_id}: its imagined episodes never end; nothing to skip")
         noise = eng.draw_noise(P, gen)
-        variants = {"every": mock.patch.object(TrackedPosterior, "predict", every),
-                    "skip": contextlib.nullcontext()}  # fmt: skip
-        times: dict[str, list[float]] = {k: [] for k in variants}
+        times: dict[bool, list[float]] = {False: [], True: []}
         out = {}
         for i in range(2 + args.repeats):  # two warm-up rounds, then interleaved
-            for k, ctx in variants.items():
-                with ctx:
-                    t0 = time.perf_counter()
-                    out[k] = eng.evaluate(thetas, s0, noise, record=i == 0)
-                    if i >= 2:
-                        times[k].append(time.perf_counter() - t0)
-                if i == 0 and k == "skip":
-                    rewards = out[k].rewards  # (C, P, H): 0 after the step that ended it
+            for skip in times:
+                eng.skip_ended = skip
+                t0 = time.perf_counter()
+                out[skip] = eng.evaluate(thetas, s0, noise)
+                if i >= 2:
+                    times[skip].append(time.perf_counter() - t0)
+        read = {}
         with mock.patch.object(kernels, "history_step", counting):
-            eng.evaluate(thetas, s0, noise)
-        # a particle has ended at step t if it ended before: its reward there and after is 0
-        ended_steps = (rewards.flip(-1).abs().cumsum(-1).flip(-1) == 0).double().mean().item()
-        skipped = rows["skipped"] / (rows["read"] + rows["skipped"])
-        rows.update(read=0, skipped=0)
+            for skip in (False, True):
+                eng.skip_ended = skip
+                calls.clear()
+                eng.evaluate(thetas, s0, noise)
+                read[skip] = sum(t * groups * on for t, groups, on in calls)
+        models = sum(1 for t, _, _ in calls if t == 0)  # tracked models, one call each a step
+        B = C * P
+        ended = 1.0 - sum(on for _, _, on in calls) / models / (H * B)
         ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
-        diff = (out["every"].returns - out["skip"].returns).abs().max().item()
+        diff = (out[False].returns - out[True].returns).abs().max().item()
         print(
-            f"| {env_id} | {C} x {P} x {H} | {100 * ended_steps:.0f}% | {100 * skipped:.0f}% | "
-            f"{ms['every']:.1f} | {ms['skip']:.1f} | {ms['every'] / ms['skip']:.2f}x | "
-            f"{diff:.1e} |"
+            f"| {env_id} | {C} x {P} x {H} | {100 * ended:.0f}% | "
+            f"{100 * read[True] / read[False]:.0f}% | {ms[False]:.1f} | {ms[True]:.1f} | "
+            f"{ms[False] / ms[True]:.2f}x | {diff:.1e} |"
         )
 
 

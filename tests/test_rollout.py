@@ -415,41 +415,69 @@ def test_fused_kernel_skips_the_history_of_inactive_particles_only():
         tps["torch"].predict(tps["torch"].features(x), active[:3])
 
 
+@pytest.mark.parametrize(("shared", "linear"), [(False, False), (True, False), (False, True)])
+def test_features_of_active_rows_only(shared, linear):
+    # the active rows are the full batch's rows; the others are zeros
+    dyn, _rew = _fitted_models(shared=shared, linear=linear)
+    tp = TrackedPosterior(dyn, 5, capacity=2)
+    x = torch.randn(5, S + A, generator=torch.Generator().manual_seed(3), dtype=f64)
+    active = torch.tensor([False, True, True, False, True])
+    full, part = tp.features(x), tp.features(x, active)
+    for a, b in zip(part, full):
+        torch.testing.assert_close(a[:, active], b[:, active], rtol=1e-12, atol=1e-12)
+        assert torch.equal(a[:, ~active], torch.zeros_like(a[:, ~active]))
+    none = tp.features(x, torch.zeros(5, dtype=torch.bool))
+    assert all(torch.equal(a, torch.zeros_like(a)) for a in none)
+    with pytest.raises(ValueError, match="active must be"):
+        tp.features(x, active[:2])
+
+
 @pytest.mark.parametrize("belief_input", [True, False])
-def test_engine_with_ended_particles_fused_equals_torch(belief_input, monkeypatch):
-    # the engine passes the running particles to the fused kernel, which skips the ended
-    # ones' histories: every return, state and reward stays the torch path's
+@pytest.mark.parametrize("kernel", ["fused", "torch"])
+def test_skipping_ended_particles_equals_computing_every_one(belief_input, kernel, monkeypatch):
+    # skip_ended (the default): no features or history products for ended particles, and no
+    # steps once all have ended; every return, end state and alive flag stays that of the
+    # engine that computes every particle to the horizon
     dyn, rew = _fitted_models()
     policy = _policy(3 if belief_input else 0)
     emb = BeliefEmbedding([dyn, rew], 3, torch.Generator().manual_seed(5)) if belief_input else None
     g = torch.Generator().manual_seed(9)
     th = torch.randn(3, policy.num_params, generator=g, dtype=f64)
     s0 = torch.rand(6, S, generator=g, dtype=f64) * 2 - 1
-
-    def done(s, a, s_next):
-        return s_next[..., 0] > 0.3
-
-    skipped = []  # how many particles each fused call skipped
+    calls = []  # (t, running particles) of each fused kernel call
     step = kernels.history_step
 
     def counting(*args):
         active = args[-1]
-        skipped.append(int((~active).sum()) if len(active) else 0)
+        calls.append((args[3], int(active.sum()) if len(active) else args[-2]))
         return step(*args)
 
     monkeypatch.setattr(kernels, "history_step", counting)
-    res = {}
-    for k in ("fused", "torch"):
-        eng = RolloutEngine(dyn, policy, horizon=10, gamma=0.9, reward_model=rew, embedding=emb,
-                            terminal_fn=done, kernel=k)  # fmt: skip
-        res[k] = eng.evaluate(th, s0, eng.draw_noise(6, torch.Generator().manual_seed(3)),
-                              record=True)  # fmt: skip
-    assert not res["torch"].alive.all() and res["torch"].alive.any()
-    torch.testing.assert_close(res["fused"].returns, res["torch"].returns, rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(res["fused"].states, res["torch"].states, rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(res["fused"].rewards, res["torch"].rewards, rtol=1e-10, atol=1e-10)
-    assert torch.equal(res["fused"].alive, res["torch"].alive)
-    assert max(skipped) > 0  # the ended particles were skipped
+
+    for done in (lambda s, a, s_next: s_next[..., 0] > 0.3, lambda s, a, s_next: s[..., 0] < 9):
+        res = {}
+        for skip in (False, True):
+            calls.clear()
+            eng = RolloutEngine(
+                dyn, policy, horizon=10, gamma=0.9, reward_model=rew, embedding=emb,
+                terminal_fn=done, kernel=kernel, skip_ended=skip,
+            )  # fmt: skip
+            nz = eng.draw_noise(6, torch.Generator().manual_seed(3))
+            plain = eng.evaluate(th, s0, nz)
+            steps = {t for t, _ in calls}  # the steps the kernel ran
+            res[skip] = plain, eng.evaluate(th, s0, nz, record=True)  # record: every step
+        (every, every_rec), (skipped, skipped_rec) = res[False], res[True]
+        assert not every.alive.all()
+        for a, b in ((skipped, every), (skipped_rec, every)):
+            torch.testing.assert_close(a.particle_returns, b.particle_returns, rtol=1e-10, atol=1e-10)
+            torch.testing.assert_close(a.end_states, b.end_states, rtol=1e-10, atol=1e-10)
+            assert torch.equal(a.alive, b.alive)
+        for name in ("states", "rewards"):
+            torch.testing.assert_close(getattr(skipped_rec, name), getattr(every_rec, name))
+        if kernel == "fused":
+            assert min(on for _, on in calls) < 18  # some ended particles were skipped
+        if not every.alive.any() and kernel == "fused":  # all end at their first step
+            assert steps == {0}  # so the rollout stops after it
 
 
 def test_fused_kernel_two_predictions_before_an_update_keep_their_own_rows():
