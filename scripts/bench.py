@@ -787,7 +787,7 @@ SECTIONS = [
     ("pilco", "PILCO: GP fit and policy objective against the data size", "pilco --threads 1"),
     (
         "ended",
-        "Ended imagined episodes: the fused kernel skips their histories",
+        "Ended imagined particles skipped (RolloutEngine.skip_ended), a first search",
         "ended --threads 1 --envs InvertedPendulumBulletEnv-v0 InvertedDoublePendulumBulletEnv-v0",
     ),
     ("quickstart", "The README's quickstart, wall time", "quickstart --repeats 3"),
