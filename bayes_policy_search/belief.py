@@ -202,25 +202,8 @@ class TrackedPosterior:
         self.embed_dim = 0
 
     # ------------------------------------------------------------------ per step
-    def features(self, x: Tensor, active: Tensor | None = None) -> Features:
-        """Whitened features and fitted-posterior mean at raw inputs ``x (B, in_dim)``.
-
-        ``active (B,)`` bool, or None for all: only these rows are computed; the others get
-        zeros (psi and mean), for a :meth:`predict` given the same ``active`` to skip."""
-        if active is None or bool(active.all()):
-            return self._features(x)
-        if active.shape != (x.shape[0],):
-            raise ValueError(f"active must be ({x.shape[0]},) bool, received {tuple(active.shape)}")
-        G, D, M = self.num_groups, self.num_features, self.num_targets
-        psi = torch.zeros(G, x.shape[0], D, dtype=torch.float64, device=x.device)
-        mean = torch.zeros(G, x.shape[0], M, dtype=torch.float64, device=x.device)
-        rows = active.nonzero().squeeze(-1)
-        if len(rows):
-            part = self._features(x[rows])
-            psi[:, rows], mean[:, rows] = part.psi, part.mean0
-        return Features(psi, mean)
-
-    def _features(self, x: Tensor) -> Features:
+    def features(self, x: Tensor) -> Features:
+        """Whitened features and fitted-posterior mean at raw inputs ``x (B, in_dim)``."""
         x = x.to(torch.float64)
         if self.num_groups == 1 and self.linear is None:
             # one group (the reward, a shared-covariance model): 2-D GEMMs, the same products

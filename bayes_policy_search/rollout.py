@@ -94,10 +94,10 @@ class RolloutEngine:
             per-particle posteriors the embedding sees, tracked with the same imagined
             transitions as the simulating models' (``BPSConfig.incumbent_own_fit``: the fit a
             kept policy was chosen under); None: the simulating models' own posteriors.
-        skip_ended: spend nothing on particles that have ended (``terminal_fn``,
-            ``boundary_fn``): their features are not computed, the fused kernel skips their
-            histories, and a rollout whose particles have all ended stops (``record=False``).
-            What running particles do is the same up to round-off; False computes every
+        skip_ended: spend little on particles that have ended (``terminal_fn``,
+            ``boundary_fn``): the fused kernel skips their histories, and a rollout whose
+            particles have all ended stops (``record=False``). Returns, end states and
+            recorded running particles are bit for bit those of False, which computes every
             particle to the horizon (the reference; ``scripts/bench.py ended``).
     """
 
@@ -328,11 +328,12 @@ class RolloutEngine:
                 )
             x = torch.cat([s, a], dim=-1)
             # the particles still running: an ended one's prediction is read by no one (its
-            # state stays put, its reward is 0), so its features are not computed and the
-            # fused kernel skips its history
+            # state stays put, its reward is 0), so the fused kernel skips its history (its
+            # features are still computed: a GEMM over fewer rows would change the others'
+            # round-off, and with it every later generation of a search)
             live = alive > 0 if skip else None
             # dynamics: predict, sample s' from the predictive, BayesUpdate (thesis eq. 3.3)
-            pred = dyn.predict(dyn.features(x, live), live)
+            pred = dyn.predict(dyn.features(x), live)
             y = dyn.sample(pred, dyn_eps[t], self.aleatoric)
             dyn.observe(pred, y)
             s_next = self.dynamics.outputs(x, self.dynamics.ungrouped(y))
@@ -345,7 +346,7 @@ class RolloutEngine:
             # reward
             if rew is not None:
                 xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
-                pred_r = rew.predict(rew.features(xr, live), live)
+                pred_r = rew.predict(rew.features(xr), live)
                 y_r = pred_r.mean
                 if self.sample_reward:
                     y_r = rew.sample(pred_r, rew_eps[t], self.aleatoric)
@@ -410,11 +411,11 @@ class RolloutEngine:
         residual): only its covariance enters the embedding."""
         assert self.input_models is not None
         dyn = self.input_models[0]
-        pred = inputs[0].predict(inputs[0].features(x, live), live)
+        pred = inputs[0].predict(inputs[0].features(x), live)
         inputs[0].observe(pred, dyn.grouped(dyn.targets(x, s_next)))
         if len(inputs) > 1:
             xr = x if self.reward_inputs == "sa" else torch.cat([x, s_next], dim=-1)
-            pred_r = inputs[1].predict(inputs[1].features(xr, live), live)
+            pred_r = inputs[1].predict(inputs[1].features(xr), live)
             inputs[1].observe(pred_r, pred_r.mean)
 
 

@@ -597,10 +597,11 @@ def bench_reward(args: argparse.Namespace) -> None:
 
 def bench_ended(args: argparse.Namespace) -> None:
     """One CMA-ES generation (thesis settings, belief tracking on) on a task whose imagined
-    episodes end (the PyBullet pendulums' termination and rail ends), with the engine spending
-    nothing on ended particles (``RolloutEngine.skip_ended``: no features, no history products,
-    and no steps once all have ended) against computing every particle to the horizon (the
-    engine before it), the same thetas, start states and noise, interleaved. Models fitted on
+    episodes end (the PyBullet pendulums' termination and rail ends), with the engine skipping
+    ended particles (``RolloutEngine.skip_ended``: no history products for them, and no steps
+    once all have ended) against computing every particle to the horizon (the engine before
+    it), the same thetas, start states and noise, interleaved; the fitness is bit for bit the
+    same (its largest difference is printed). Models fitted on
     the first random episode and a population of random weights: the regime of the first
     searches, whose candidates fall soonest. Printed beside it: the share of particle-steps
     after the particle ended, and the history rows the fused kernel read against those it

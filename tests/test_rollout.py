@@ -415,28 +415,11 @@ def test_fused_kernel_skips_the_history_of_inactive_particles_only():
         tps["torch"].predict(tps["torch"].features(x), active[:3])
 
 
-@pytest.mark.parametrize(("shared", "linear"), [(False, False), (True, False), (False, True)])
-def test_features_of_active_rows_only(shared, linear):
-    # the active rows are the full batch's rows; the others are zeros
-    dyn, _rew = _fitted_models(shared=shared, linear=linear)
-    tp = TrackedPosterior(dyn, 5, capacity=2)
-    x = torch.randn(5, S + A, generator=torch.Generator().manual_seed(3), dtype=f64)
-    active = torch.tensor([False, True, True, False, True])
-    full, part = tp.features(x), tp.features(x, active)
-    for a, b in zip(part, full):
-        torch.testing.assert_close(a[:, active], b[:, active], rtol=1e-12, atol=1e-12)
-        assert torch.equal(a[:, ~active], torch.zeros_like(a[:, ~active]))
-    none = tp.features(x, torch.zeros(5, dtype=torch.bool))
-    assert all(torch.equal(a, torch.zeros_like(a)) for a in none)
-    with pytest.raises(ValueError, match="active must be"):
-        tp.features(x, active[:2])
-
-
 @pytest.mark.parametrize("belief_input", [True, False])
 @pytest.mark.parametrize("kernel", ["fused", "torch"])
 def test_skipping_ended_particles_equals_computing_every_one(belief_input, kernel, monkeypatch):
-    # skip_ended (the default): no features or history products for ended particles, and no
-    # steps once all have ended; every return, end state and alive flag stays that of the
+    # skip_ended (the default): no history products for ended particles, and no steps once
+    # all have ended; every return, end state and alive flag is, bit for bit, that of the
     # engine that computes every particle to the horizon
     dyn, rew = _fitted_models()
     policy = _policy(3 if belief_input else 0)
@@ -468,12 +451,11 @@ def test_skipping_ended_particles_equals_computing_every_one(belief_input, kerne
             res[skip] = plain, eng.evaluate(th, s0, nz, record=True)  # record: every step
         (every, every_rec), (skipped, skipped_rec) = res[False], res[True]
         assert not every.alive.all()
-        for a, b in ((skipped, every), (skipped_rec, every)):
-            torch.testing.assert_close(a.particle_returns, b.particle_returns, rtol=1e-10, atol=1e-10)
-            torch.testing.assert_close(a.end_states, b.end_states, rtol=1e-10, atol=1e-10)
-            assert torch.equal(a.alive, b.alive)
+        for a, b in ((skipped, every), (skipped_rec, every)):  # bit for bit
+            assert torch.equal(a.particle_returns, b.particle_returns)
+            assert torch.equal(a.end_states, b.end_states) and torch.equal(a.alive, b.alive)
         for name in ("states", "rewards"):
-            torch.testing.assert_close(getattr(skipped_rec, name), getattr(every_rec, name))
+            assert torch.equal(getattr(skipped_rec, name), getattr(every_rec, name))
         if kernel == "fused":
             assert min(on for _, on in calls) < 18  # some ended particles were skipped
         if not every.alive.any() and kernel == "fused":  # all end at their first step
