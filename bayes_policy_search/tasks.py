@@ -357,13 +357,20 @@ THESIS_TASKS: dict[str, Task] = {
             # reach by 3 on 18/20 seeds against 14/20, stays 16/20 against 13/20, at 2x the
             # wall time (invertedpendulum_continued_check_restarts_1*, seeds 0-19; with the
             # 150-step check it lost every stay: invertedpendulum_restarts_1). On new seeds
-            # 20-29 these defaults give 7/10 and 6/10 (invertedpendulum_defaults_seeds_20_29)
+            # 20-29 these defaults gave 7/10 and 6/10 (invertedpendulum_defaults_seeds_20_29).
+            # Each imagined step drawn from the epistemic part of the predictive only, as on
+            # the double pendulum: reach by 3 on 13/18 new seeds 30-47 (the predictive's 13/18)
+            # and at 950 at episode 2 on 8 against 4; over 8 episodes on seeds 20-29 reach by
+            # 3 on 9/10 and stays through 8 on 8/10, against 7/10 and 6/10, the rule set
+            # before its rows (invertedpendulum_epistemic_reach_probe_seeds_30_47,
+            # invertedpendulum_epistemic_seeds_20_29; docs/findings.md)
             settings=_BULLET
             | {
                 "incumbent_tolerance": 0.001,
                 "continued_starts": 0.25,
                 "incumbent_horizon": "episode",
                 "restarts": 1,
+                "imagined_noise": "epistemic",
             },
         ),
         # The reward is a function of the pre-step state only (see envs/rewards.py).
@@ -391,8 +398,7 @@ THESIS_TASKS: dict[str, Task] = {
             # 6 / 12, against 0 / 2 on 12-13 at the settings before it and 1 / 4 on 12-15 with
             # the epistemic part alone (docs/findings.md; inverteddoublependulum_defaults_seeds_
             # 20_23, _epistemic_horizon_growth_seeds_12_15, _16_19, _epistemic_noise_seeds_12_15,
-            # _defaults_seeds_10_13). Not measured on InvertedPendulum, whose early particles
-            # end by the models' own uncertainty
+            # _defaults_seeds_10_13). InvertedPendulum draws the same way (above)
             settings=_BULLET | {"features": 256, "imagined_noise": "epistemic", "horizon_max": 250},
         ),
         # Not a thesis task; its true reward is the same cos(pole angle).
