@@ -229,8 +229,11 @@ class TrackedPosterior:
         kernel skips their history, the torch ops compute it anyway, and neither lets them
         decide :attr:`float32_trusted`."""
         psi, mean = feats
-        if active is not None and active.shape != (self.batch,):
-            raise ValueError(f"active must be ({self.batch},) bool, received {tuple(active.shape)}")
+        if active is not None and (active.shape != (self.batch,) or active.dtype != torch.bool):
+            raise ValueError(
+                f"active must be a ({self.batch},) bool tensor, received {tuple(active.shape)} "
+                f"{active.dtype}"
+            )
         if self.fused and self.track and not psi.requires_grad:  # numba sees no autograd
             return self._predict_fused(psi, mean, active)
         t = self.steps

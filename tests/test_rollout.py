@@ -411,8 +411,10 @@ def test_fused_kernel_skips_the_history_of_inactive_particles_only():
         tps["torch"].max_prior_quad.item(), rel=1e-6
     )
     assert tps["fused"].max_prior_quad.item() < far
-    with pytest.raises(ValueError, match="active must be"):
-        tps["torch"].predict(tps["torch"].features(x), active[:3])
+    for tp in tps.values():  # a wrong shape or a mask that is not bool, on both paths
+        for bad in (active[:3], active.double()):
+            with pytest.raises(ValueError, match="active must be"):
+                tp.predict(tp.features(x), bad)
 
 
 @pytest.mark.parametrize("belief_input", [True, False])
