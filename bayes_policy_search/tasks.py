@@ -363,7 +363,8 @@ THESIS_TASKS: dict[str, Task] = {
             # and at 950 at episode 2 on 8 against 4; over 8 episodes on seeds 20-29 reach by
             # 3 on 9/10 and stays through 8 on 8/10, against 7/10 and 6/10, the rule set
             # before its rows (invertedpendulum_epistemic_reach_probe_seeds_30_47,
-            # invertedpendulum_epistemic_seeds_20_29; docs/findings.md)
+            # invertedpendulum_epistemic_seeds_20_29; docs/findings.md). On new seeds 30-39:
+            # 6/10 and 3/10 (invertedpendulum_defaults_seeds_30_39), short of the target
             settings=_BULLET
             | {
                 "incumbent_tolerance": 0.001,
