@@ -87,7 +87,9 @@ class BPSConfig:
     every imagined step is a random walk the real system does not have: on the double
     pendulum it ends the imagined particles of a policy that holds 160-325 real steps at a
     median of about 110 (docs/findings.md). Each particle's posterior still observes its draw
-    under the fitted noise (eq. 3.3 unchanged)"""
+    under the fitted noise (eq. 3.3 unchanged). Pendulum keeps the predictive: with the
+    epistemic part it reached -200 by episode 3 on 7 of 20 seeds against 10
+    (pendulum_epistemic_reach_probe_seeds_20_39)"""
     imagined_termination: bool | None = None
     """end imagined particles where the task's termination function (Task.terminal_fn, e.g.
     MountainCar's goal) says the real episode would end; the thesis's rollouts never end (4.2).
