@@ -85,6 +85,10 @@ _MODEL: dict[str, list[Any]] = {
         "Multiline",
         _per_output("model/dynamics_nll"),
     ],
+    "dynamics one-step squared error / epistemic variance per output (1: calibrated)": [
+        "Multiline",
+        _per_output("model/dynamics_calibration"),
+    ],
     "reward one-step RMSE, new episode before it is added": [
         "Multiline",
         _exact("model/reward_rmse"),

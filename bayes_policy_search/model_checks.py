@@ -16,13 +16,18 @@ from bayes_policy_search.world_model import WorldModel
 
 
 def one_step_error(world: WorldModel, ep: Episode) -> dict[str, float]:
-    """One-step error of the fitted models on ``ep`` (before it is added): RMSE and mean
-    negative log predictive density per state dimension (raw units), overall RMSE and
-    NLL (normalised units), and the reward's RMSE."""
+    """One-step error of the fitted models on ``ep`` (before it is added): RMSE, mean
+    negative log predictive density and calibration per state dimension (raw units), overall
+    RMSE and NLL (normalised units), and the reward's RMSE. Calibration is the mean squared
+    error over the epistemic variance (the imagined steps' spread with ``imagined_noise =
+    "epistemic"``): about 1 where the fit knows its error, below 1 where it is underconfident
+    (imagined particles spread faster than the real system), above where overconfident."""
     x = torch.as_tensor(np.concatenate([ep.observations, ep.actions], -1))
     nxt = torch.as_tensor(ep.next_observations)
     mean, var = world.dynamics.predict(x)
+    _, epistemic = world.dynamics.predict(x, include_noise=False)
     err2 = (mean - nxt).pow(2)
+    calibration = (err2 / epistemic.clamp_min(torch.finfo(epistemic.dtype).tiny)).mean(0)
     out = {
         "model/dynamics_one_step_rmse": float(err2.mean().sqrt()),
         "model/dynamics_one_step_nll": world.dynamics.negative_log_likelihood(x, nxt),
@@ -31,6 +36,7 @@ def one_step_error(world: WorldModel, ep: Episode) -> dict[str, float]:
     for i in range(world.state_dim):
         out[f"model/dynamics_rmse/{i}"] = float(err2[:, i].mean().sqrt())
         out[f"model/dynamics_nll/{i}"] = float(nll[:, i].mean())
+        out[f"model/dynamics_calibration/{i}"] = float(calibration[i])
     if world.reward_model is not None:
         rm, _ = world.reward_model.predict(world.reward_input(x, nxt))
         pred = rm[:, 0]

@@ -35,11 +35,16 @@ judge the policy in a world harsher than the real one; ``--imagined-noise`` (any
 imagines) overrides the checkpoint's ``imagined_noise`` to compare.
 
     python scripts/diagnose.py RUN/agent.pt --held-out
+    python scripts/diagnose.py RUN/agent.pt --held-out shared_covariance
 
 refits the models on the first k real episodes, for each k, and scores each fit's one-step
 predictions of episode k + 1 (RMSE in raw units, NLL in normalised units), under the
-checkpoint's dynamics kernel and under the same with ``linear_features`` switched the other
-way (SE against SE + linear): which kernel the checkpoint's own data favour, held out.
+checkpoint's config and under the same with one field switched the other way:
+``linear_features`` (SE against SE + linear, the default) or ``shared_covariance`` (one
+multi-output dynamics model against one per output): which the checkpoint's own data favour,
+held out. Per state output it also prints the calibration of each fit's epistemic variance
+(mean squared error over it): below 1, the imagined particles spread faster than the real
+system goes astray, a model more pessimistic than the world.
 
     python scripts/diagnose.py RUN/agent.pt --fitness-noise 7 14 21
 
@@ -98,8 +103,13 @@ def main() -> int:
     )
     mode.add_argument(
         "--held-out",
-        action="store_true",
-        help="fits on the first k episodes scored on episode k + 1, SE against SE + linear",
+        nargs="?",
+        const="linear_features",
+        choices=HELD_OUT_SWITCHES,
+        metavar="FIELD",
+        help="fits on the first k episodes scored on episode k + 1, under the checkpoint's "
+        "config and with FIELD switched: linear_features (default: SE against SE + linear) "
+        "or shared_covariance (one multi-output dynamics model against one per output)",
     )
     mode.add_argument(
         "--fitness-noise",
@@ -122,8 +132,8 @@ def main() -> int:
         help="imagine with this BPSConfig.imagined_noise instead of the checkpoint's",
     )
     args = p.parse_args()
-    fixed = (args.episode_ends, args.reward_at, args.fitness_noise)
-    if any(v is not None for v in fixed) or args.held_out:
+    fixed = (args.episode_ends, args.reward_at, args.fitness_noise, args.held_out)
+    if any(v is not None for v in fixed):
         for flag in ("episodes", "particles", "imagined_noise"):
             if getattr(args, flag) is not None:
                 p.error(
@@ -142,8 +152,8 @@ def main() -> int:
     if args.reward_at is not None:
         reward_at(agent, [_floats(x) for x in args.reward_at])
         return 0
-    if args.held_out:
-        held_out(agent)
+    if args.held_out is not None:
+        held_out(agent, args.held_out)
         return 0
     if not agent.world.fitted:
         raise SystemExit(
@@ -259,9 +269,23 @@ def reward_at(
     return rows
 
 
-def held_out(agent: BayesPolicySearchAgent) -> dict[bool, list[dict[str, float]]]:
-    """Print, and return by ``linear_features``, the rows of ``model_checks.held_out_errors``
-    under the checkpoint's dynamics kernel and under the same with its linear part switched."""
+HELD_OUT_SWITCHES = ("linear_features", "shared_covariance")
+"""--held-out: the BPSConfig fields it can switch, with how each value reads in its tables"""
+_HELD_OUT_NAMES = {
+    "linear_features": {False: "SE", True: "SE + linear"},
+    "shared_covariance": {False: "one per output", True: "multi-output"},
+}
+
+
+def held_out(
+    agent: BayesPolicySearchAgent, field: str = "linear_features"
+) -> dict[bool, list[dict[str, float]]]:
+    """Print, and return by the value of ``field``, the rows of
+    ``model_checks.held_out_errors`` under the checkpoint's config and under the same with the
+    boolean ``field`` (one of HELD_OUT_SWITCHES) switched: the overall one-step errors, then per
+    state output its RMSE and calibration (squared error over the epistemic variance)."""
+    if field not in HELD_OUT_SWITCHES:
+        raise SystemExit(f"diagnose: --held-out switches one of {HELD_OUT_SWITCHES}, not {field!r}")
     if agent.num_episodes < 2:
         raise SystemExit("diagnose: --held-out needs a checkpoint with at least 2 real episodes")
     if agent.config.variance_recalibration is not None:
@@ -269,24 +293,23 @@ def held_out(agent: BayesPolicySearchAgent) -> dict[bool, list[dict[str, float]]
             "diagnose: --held-out refits from scratch, without the variance_recalibration "
             "scales this agent's fits were tempered by; it cannot score them as the agent fitted"
         )
-    own = agent.config.linear_features
+    own = bool(getattr(agent.config, field))
     rows = {
-        lin: model_checks.held_out_errors(agent.world, linear_features=lin)
-        for lin in (own, not own)
+        value: model_checks.held_out_errors(agent.world, **{field: value})
+        for value in (own, not own)
     }
+    names = _HELD_OUT_NAMES[field]
+    pair = f"{names[False]}, {names[True]}"
     print(
         f"{agent.task.env_id}: the models fitted on episodes 1..k, scored on episode k + 1 "
-        f"(one-step; the checkpoint's kernel is {'SE + linear' if own else 'SE'})"
+        f"(one-step; the checkpoint's {field} is {own}: {names[own]})"
     )
-    print(
-        "| k | fitted on | next episode | relative RMSE: SE, SE + linear | RMSE: SE, SE + linear "
-        "| NLL: SE, SE + linear |"
-    )
+    print(f"| k | fitted on | next episode | relative RMSE: {pair} | RMSE: {pair} | NLL: {pair} |")
     print("|---|---|---|---|---|---|")
     steps = [len(r) for r in agent.world.data["rew"]]
-    for se, lin in zip(rows[False], rows[True]):
+    for off, on in zip(rows[False], rows[True]):
         cells = [
-            f"{se[key]:.{digits}f}, {lin[key]:.{digits}f}"
+            f"{off[key]:.{digits}f}, {on[key]:.{digits}f}"
             for key, digits in (
                 ("relative_rmse", 3),
                 ("model/dynamics_one_step_rmse", 4),
@@ -294,10 +317,24 @@ def held_out(agent: BayesPolicySearchAgent) -> dict[bool, list[dict[str, float]]
             )
         ]
         print(
-            f"| {se['k']} | {se['transitions']} | {steps[se['k']]} steps | "
+            f"| {off['k']} | {off['transitions']} | {steps[off['k']]} steps | "
             + " | ".join(cells)
             + " |"
         )
+    print(
+        f"\nPer state output, {pair}: RMSE (raw units) and calibration, the mean squared error "
+        "over the epistemic variance (1: calibrated; below 1 the imagined steps spread more "
+        "than the real errors, above 1 less)"
+    )
+    print("| k | output | RMSE | calibration |")
+    print("|---|---:|---|---|")
+    for off, on in zip(rows[False], rows[True]):
+        for i in range(agent.world.state_dim):
+            rmse, cal = (f"model/dynamics_{key}/{i}" for key in ("rmse", "calibration"))
+            print(
+                f"| {off['k']} | {i} | {off[rmse]:.4g}, {on[rmse]:.4g} "
+                f"| {off[cal]:.3g}, {on[cal]:.3g} |"
+            )
     return rows
 
 

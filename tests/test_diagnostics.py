@@ -11,6 +11,7 @@ import torch
 
 from agents.runner import resolve_config, run_seed
 from bayes_policy_search.diagnostics import coverage, regression_study, trajectory_calibration
+from bayes_policy_search.evaluation import Episode
 from bayes_policy_search.experiment import ExperimentSpec
 from bayes_policy_search.model_checks import imagined_ends, one_step_error
 from bayes_policy_search.report import markdown_sections, write_figures
@@ -341,12 +342,18 @@ def test_diagnose_main_runs_one_mode_and_refuses_flags_it_would_ignore(
     assert "| 1, 0, 0, 0 |" in out and "| -1, 0, 0.5, 1 |" in out
     code, out, _ = main(str(ckpt), "--episode-ends", "2")
     assert code == 0 and "episode 2 (policy)" in out and "| 1, 0, 0, 0 |" not in out
+    code, out, _ = main(str(ckpt), "--held-out", "shared_covariance")
+    assert code == 0 and "calibration" in out and "multi-output" in out
+    code, out, _ = main(str(ckpt), "--held-out")
+    assert code == 0 and "SE + linear" in out
     refused = [
         (["--episode-ends", "1", "--reward-at=1,0,0,0"], "not allowed with argument"),
         (["--reward-at=1,0,0,0", "--policy-of", str(ckpt)], "not allowed with argument"),
         (["--episode-ends", "1", "--episodes", "3"], "--episodes has no use with"),
         (["--reward-at=1,0,0,0", "--particles", "5"], "--particles has no use with"),
         (["--fitness-noise", "4", "--particles", "5"], "--particles has no use with"),
+        (["--held-out", "--episodes", "3"], "--episodes has no use with"),
+        (["--held-out", "features"], "invalid choice"),
     ]
     for argv, message in refused:
         code, out, err = main(str(ckpt), *argv)
@@ -392,7 +399,8 @@ def test_diagnose_held_out_refits_as_the_agent_did_and_switches_the_linear_part(
     rows = diagnose.held_out(agent)
     out = capsys.readouterr().out
     n1, n2 = (len(r) for r in agent.world.data["rew"])
-    assert "the checkpoint's kernel is SE)" in out and f"\n| 1 | {n1} | {n2} steps |" in out
+    assert "the checkpoint's linear_features is False: SE)" in out
+    assert f"\n| 1 | {n1} | {n2} steps |" in out
     assert agent.num_episodes == 2 and not agent.config.linear_features  # the agent untouched
     se, lin = rows[False], rows[True]
     assert [r["k"] for r in se] == [r["k"] for r in lin] == [1]
@@ -408,6 +416,46 @@ def test_diagnose_held_out_refits_as_the_agent_did_and_switches_the_linear_part(
         [se[0][f"model/dynamics_rmse/{i}"] / (nxt - obs)[:, i].std() for i in range(3)]
     )
     assert se[0]["relative_rmse"] == pytest.approx(by_hand)
+
+
+def test_one_step_calibration_is_the_squared_error_over_the_epistemic_variance(
+    two_episode_agent,
+):
+    world = two_episode_agent.world
+    obs, act, nxt = (world.data[key][1] for key in ("obs", "act", "next"))
+    ep = Episode(0.0, len(obs), obs, act, world.data["rew"][1], nxt, terminated=False)
+    out = one_step_error(world, ep)
+    for i in range(world.state_dim):  # point by point, from the posterior's own algebra
+        x = torch.as_tensor(np.concatenate([obs, act], -1))
+        mean, with_noise = world.dynamics.predict(x)
+        noise_var = with_noise - world.dynamics.predict(x, include_noise=False)[1]
+        ratios = []
+        for t in range(len(obs)):
+            err2 = float(mean[t, i] - nxt[t, i]) ** 2
+            ratios.append(err2 / float(with_noise[t, i] - noise_var[t, i]))
+        assert out[f"model/dynamics_calibration/{i}"] == pytest.approx(np.mean(ratios), rel=1e-9)
+        assert 0.0 < out[f"model/dynamics_calibration/{i}"] < np.inf
+
+
+def test_diagnose_held_out_switches_the_shared_covariance_and_prints_each_output(
+    capsys, two_episode_agent
+):
+    diagnose = _load_diagnose_script()
+    agent = two_episode_agent
+    rows = diagnose.held_out(agent, "shared_covariance")
+    out = capsys.readouterr().out
+    assert "the checkpoint's shared_covariance is False: one per output)" in out
+    assert "RMSE: one per output, multi-output" in out
+    per_output, shared = rows[False], rows[True]
+    logged = next(h for h in agent.history if h["episode"] == 2)
+    for i in range(3):  # the agent's own form is its own first fit, as logged
+        key = f"model/dynamics_calibration/{i}"
+        assert per_output[0][key] == pytest.approx(logged[key], rel=1e-9)
+        assert shared[0][key] != per_output[0][key]
+        assert f"| 1 | {i} | {per_output[0][f'model/dynamics_rmse/{i}']:.4g}, " in out
+    assert not agent.config.shared_covariance  # the agent untouched
+    with pytest.raises(SystemExit, match="switches one of"):
+        diagnose.held_out(agent, "features")
 
 
 def test_diagnose_held_out_needs_two_episodes():

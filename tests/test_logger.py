@@ -40,6 +40,7 @@ MODEL_TAGS = [
     "model/dynamics_rmse/0",
     "model/dynamics_rmse/2",
     "model/dynamics_nll/1",
+    "model/dynamics_calibration/0",
     "model/reward_rmse",
 ]
 SEARCH_TAGS = [
