@@ -364,7 +364,15 @@ THESIS_TASKS: dict[str, Task] = {
             # 3 on 9/10 and stays through 8 on 8/10, against 7/10 and 6/10, the rule set
             # before its rows (invertedpendulum_epistemic_reach_probe_seeds_30_47,
             # invertedpendulum_epistemic_seeds_20_29; docs/findings.md). On new seeds 30-39:
-            # 6/10 and 3/10 (invertedpendulum_defaults_seeds_30_39), short of the target
+            # 6/10 and 3/10 (invertedpendulum_defaults_seeds_30_39), short of the target.
+            # Thesis deviation: one dynamics model per state output, as on the classic tasks,
+            # not 4.2's multi-output model, which the thesis chose for speed. On seeds 30-39
+            # reach by 3 on 7/10 and stays through 8 on 5/10 against 6/10 and 3/10, at about
+            # 2.8x the wall time, the rule set before its rows; the 3-episode probe on 30-47
+            # reached by 3 on 15/18 against 13/18 (invertedpendulum_per_output_seeds_30_39,
+            # invertedpendulum_per_output_reach_probe_seeds_30_47; docs/findings.md). The
+            # double pendulum keeps the multi-output model: not measured there (9 outputs of
+            # 256 features each would cost far more)
             settings=_BULLET
             | {
                 "incumbent_tolerance": 0.001,
@@ -372,6 +380,7 @@ THESIS_TASKS: dict[str, Task] = {
                 "incumbent_horizon": "episode",
                 "restarts": 1,
                 "imagined_noise": "epistemic",
+                "shared_covariance": False,
             },
         ),
         # The reward is a function of the pre-step state only (see envs/rewards.py).
