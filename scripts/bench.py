@@ -555,7 +555,11 @@ def bench_reward(args: argparse.Namespace) -> None:
     fitted to the first random episode (the same seed, so the same episode, for both); the two
     are timed in turn, so that a slow spell of the machine hits both. The models' fit is not
     timed here: a refit warm-starts from the last hyperparameters, so repeated fits time
-    nothing a run does."""
+    nothing a run does. Every particle runs to the horizon (``skip_ended`` off): the two
+    agents' dynamics fits differ (the reward model draws from the same generator), so where
+    their imagined episodes end differs, and with the skip on that, not the reward model,
+    decides the ratio on the PyBullet tasks (learned faster than known); ``ended`` times the
+    skip."""
     from agents.bps import BayesPolicySearchAgent
     from bayes_policy_search import kernels, thesis_config
 
@@ -573,6 +577,7 @@ def bench_reward(args: argparse.Namespace) -> None:
                 agent = BayesPolicySearchAgent(env_id, cfg, seed=0).learn()
             agent.world.fit()
             eng = agent.world.rollout_engine(agent.policy, cfg.horizon, agent.device)
+            eng.skip_ended = False
             gen = torch.Generator().manual_seed(1)
             n = agent.policy.num_params
             th = torch.randn(cfg.cmaes.popsize, n, generator=gen, dtype=torch.float64)
