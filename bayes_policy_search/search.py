@@ -21,10 +21,15 @@ from torch import Tensor
 from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.continued_starts import ContinuedStarts
 from bayes_policy_search.evaluation import Episode
-from bayes_policy_search.optim.cmaes import CMAESTrainer
+from bayes_policy_search.optim.cmaes import CMAESResult, CMAESTrainer
 from bayes_policy_search.rollout import RolloutEngine
 
 StartSampler = Callable[[int, torch.Generator], Tensor]
+
+
+def _judged_vectors(result: CMAESResult) -> list[Tensor]:
+    """One search's vectors for the judge: its reported ``theta``, then its earlier snapshots."""
+    return [torch.as_tensor(t, dtype=torch.float64) for t in result.snapshots[::-1]]
 
 
 class PolicySearch:
@@ -117,18 +122,18 @@ class PolicySearch:
 
         start = x0.detach().cpu().numpy()
         result = self.cmaes.optimize(new_fitness(), start, callback=on_generation)
-        theta = torch.as_tensor(result.theta, dtype=torch.float64)
-        scalars: dict[str, float] = {}
-        restarts = []
+        pools = [_judged_vectors(result)]  # per search: its reported vector, then earlier means
         for _ in range(c.restarts):
             r = self.cmaes.optimize(
                 new_fitness(), self.cmaes.random_start(start.shape[0]), callback=on_generation
             )
-            restarts.append(torch.as_tensor(r.theta, dtype=torch.float64))
+            pools.append(_judged_vectors(r))
             if r.best_fitness > result.best_fitness:
                 result = r  # the logged fitness scalars follow the best search
-        if restarts:
-            theta, check = self.select_restart(theta, restarts, judge_engine)
+        theta = pools[0][0]
+        scalars: dict[str, float] = {}
+        if sum(len(p) for p in pools) > 1:
+            theta, check = self.select_restart(pools, judge_engine)
             scalars.update(check)
         if check_incumbent:
             theta, check = self.incumbent_check(
@@ -219,19 +224,25 @@ class PolicySearch:
         return (incumbent if keep else candidate).to(torch.float64), scalars
 
     def select_restart(
-        self, warm: Tensor, restarts: list[Tensor], engine: RolloutEngine
+        self, pools: list[list[Tensor]], engine: RolloutEngine
     ) -> tuple[Tensor, dict[str, float]]:
-        """The best of the warm-started search's result and the restarts' (``config.restarts``),
-        judged like :meth:`incumbent_check`; ties go to the warm-started one."""
-        rets = self.judge([warm, *restarts], engine).mean(-1).tolist()
+        """The best of the searches' vectors, judged like :meth:`incumbent_check` on one fresh
+        draw: ``pools[0]`` is the warm-started search's, then one per restart
+        (``config.restarts``); each lists the search's reported vector first, then its earlier
+        distribution means (``config.cmaes.snapshots``). Ties go to the earliest listed, the
+        warm-started search's reported vector first."""
+        flat = [t for pool in pools for t in pool]
+        rets = self.judge(flat, engine).mean(-1).tolist()
         finite = [r if math.isfinite(r) else -math.inf for r in rets]
         i = int(np.argmax(finite))  # the first maximum: the warm start wins ties
-        scalars = {
-            "cmaes/warm_search_return": rets[0],
-            "cmaes/best_restart_return": max(finite[1:]),
-            "cmaes/took_restart": float(i > 0),
-        }
-        return ([warm, *restarts][i]).to(torch.float64), scalars
+        firsts = np.cumsum([0] + [len(p) for p in pools[:-1]]).tolist()  # reported vectors
+        n_warm = len(pools[0])
+        scalars = {"cmaes/warm_search_return": rets[0], "cmaes/took_restart": float(i >= n_warm)}
+        if len(pools) > 1:
+            scalars["cmaes/best_restart_return"] = max(finite[n_warm:])
+        if any(len(p) > 1 for p in pools):
+            scalars["cmaes/took_snapshot"] = float(i not in firsts)
+        return flat[i].to(torch.float64), scalars
 
     def horizon_returns(
         self, theta: Tensor, ep: Episode, engine: RolloutEngine

@@ -528,11 +528,20 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     taken, scalars = agent.search.incumbent_check(worse, better, engine)
     assert torch.equal(taken, better) and scalars["cmaes/kept_incumbent"] == 0.0
     # restarts are judged the same way: the better one wins from either side
-    chosen, scalars = agent.search.select_restart(worse, [still.clone().fill_(0.3), better], engine)
+    select = agent.search.select_restart
+    chosen, scalars = select([[worse], [still.clone().fill_(0.3)], [better]], engine)
     assert torch.equal(chosen, better) and scalars["cmaes/took_restart"] == 1.0
-    chosen, scalars = agent.search.select_restart(better, [worse], engine)
+    assert "cmaes/took_snapshot" not in scalars  # one vector per search: no snapshots
+    chosen, scalars = select([[better], [worse]], engine)
     assert torch.equal(chosen, better) and scalars["cmaes/took_restart"] == 0.0
     assert scalars["cmaes/warm_search_return"] > scalars["cmaes/best_restart_return"]
+    # a search's earlier snapshot is judged beside its reported vector, and can win
+    chosen, scalars = select([[worse, better]], engine)
+    assert torch.equal(chosen, better) and scalars["cmaes/took_snapshot"] == 1.0
+    assert scalars["cmaes/took_restart"] == 0.0 and "cmaes/best_restart_return" not in scalars
+    chosen, scalars = select([[worse, still.clone().fill_(0.3)], [better, worse]], engine)
+    assert torch.equal(chosen, better) and scalars["cmaes/took_snapshot"] == 0.0
+    assert scalars["cmaes/took_restart"] == 1.0
     # inside learn: no check in the first policy search (its incumbent would be the random
     # initial policy), then the chosen policy is the logged winner
     agent.learn(2)
@@ -564,8 +573,10 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
 
     agent.search.select_restart = recording
     agent.learn(2)
-    (((warm, restarts, _engine), kept),) = chosen
-    assert len(restarts) == 1 and not torch.equal(warm, restarts[0])  # two separate searches
+    (((pools, _engine), kept),) = chosen
+    ((warm,), (restart,)) = pools  # one vector per search: no snapshots by default
+    restarts = [restart]
+    assert not torch.equal(warm, restart)  # two separate searches
     torch.testing.assert_close(agent.policy.get_flat(), kept, rtol=0, atol=0)
     h = agent.history[-1]
     took = h["cmaes/best_restart_return"] > h["cmaes/warm_search_return"]

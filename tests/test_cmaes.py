@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -52,6 +53,24 @@ def test_minimises_sphere(report: str):
     assert res.best_fitness == pytest.approx(float(sphere(torch.from_numpy(res.best_theta)[None])))
     if report == "best":
         np.testing.assert_array_equal(res.theta, res.best_theta)
+
+
+def test_snapshots_are_the_means_after_their_generations():
+    """The slow, obvious version: rerun the same search for each snapshot's generation count
+    (same seed, same draws) and take its final mean."""
+    cfg = CMAESConfig(sigma0=1.0, popsize=6, generations=10, snapshots=4)
+    res = CMAESTrainer(cfg, seed=5).optimize(sphere, np.zeros(N))
+    assert len(res.snapshots) == 4
+    for snap, gens in zip(res.snapshots, [2, 5, 8, 10]):  # round(j 10 / 4), then the last
+        short = dataclasses.replace(cfg, generations=gens, snapshots=1)
+        again = CMAESTrainer(short, seed=5).optimize(sphere, np.zeros(N))
+        np.testing.assert_array_equal(snap, again.theta)
+    np.testing.assert_array_equal(res.snapshots[-1], res.theta)
+    one = CMAESTrainer(dataclasses.replace(cfg, snapshots=1), seed=5).optimize(sphere, np.zeros(N))
+    assert len(one.snapshots) == 1 and np.array_equal(one.theta, res.theta)  # draws unchanged
+    for bad in (0, 11):
+        with pytest.raises(ValueError, match="snapshots"):
+            CMAESConfig(generations=10, snapshots=bad)
 
 
 def test_reproducible_and_successive_calls_differ():

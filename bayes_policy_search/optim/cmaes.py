@@ -38,6 +38,10 @@ class CMAESConfig:
     report: Literal["mean", "best"] = "mean"
     """Which vector ``optimize`` returns as ``theta``: "mean" is the final distribution mean
     (``es.result.xfavorite``), "best" the best candidate evaluated in that call."""
+    snapshots: int = 1
+    """Vectors each call returns for a judge to weigh (``CMAESResult.snapshots``): the
+    distribution mean after generations ``round(j G / k)``, ``j = 1 .. k - 1``, then ``theta``.
+    1: ``theta`` alone."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -47,6 +51,11 @@ class CMAESConfig:
             raise ValueError(f"popsize: expected an integer >= 3, got {self.popsize!r}")
         if self.generations < 1:
             raise ValueError(f"generations: expected an integer >= 1, got {self.generations!r}")
+        if not 1 <= self.snapshots <= self.generations:
+            raise ValueError(
+                f"snapshots: expected an integer from 1 to generations ({self.generations}), "
+                f"got {self.snapshots!r}"
+            )
 
 
 @dataclass
@@ -59,6 +68,8 @@ class CMAESResult:
     """(n,) the candidate with the highest finite fitness evaluated in this call."""
     best_fitness: float
     """Its fitness (to maximise). With sampled rollouts it is optimistically biased."""
+    snapshots: list[np.ndarray] = field(default_factory=list)
+    """``config.snapshots`` (n,) vectors, the earliest first; the last is ``theta``."""
     history: list[dict[str, Any]] = field(default_factory=list)
     """Per generation: ``generation`` (0-based within the call), ``best`` and ``mean`` of the
     finite fitness values, ``sigma`` after the update, ``n_nonfinite`` candidates."""
@@ -166,6 +177,9 @@ class CMAESTrainer:
         es = cma.CMAEvolutionStrategy(x0, cfg.sigma0, self._options())
 
         history: list[dict[str, Any]] = []
+        k = cfg.snapshots
+        snap_after = {round(j * cfg.generations / k) - 1 for j in range(1, k)}
+        snapshots: list[np.ndarray] = []
         best_theta = x0.copy()
         best_fitness = -math.inf
         for gen in range(cfg.generations):
@@ -204,6 +218,8 @@ class CMAESTrainer:
                 "n_nonfinite": n_nonfinite,
             }
             history.append(entry)
+            if gen in snap_after:
+                snapshots.append(np.array(es.result.xfavorite, dtype=np.float64))
             if callback is not None:
                 callback({**entry, "fitness": raw})  # (C,) as evaluated, NaN included
 
@@ -215,6 +231,7 @@ class CMAESTrainer:
             theta=theta,
             best_theta=best_theta,
             best_fitness=best_fitness,
+            snapshots=[*snapshots, theta.copy()],
             history=history,
         )
 
