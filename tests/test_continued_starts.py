@@ -174,8 +174,9 @@ class _RecordingTrainer:
             self.seen.append(fitness_fn(self.thetas.clone()))
         best = int(self.seen[-1].argmax())
         history = [{"mean": float(self.seen[-1].mean()), "sigma": 1.0, "n_nonfinite": 0}]
+        theta = self.thetas[best].numpy()
         return SimpleNamespace(
-            theta=self.thetas[best].numpy(), best_fitness=float(self.seen[-1][best]),
+            theta=theta, best_fitness=float(self.seen[-1][best]), snapshots=[theta],
             history=history,
         )  # fmt: skip
 
