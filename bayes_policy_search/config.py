@@ -298,6 +298,13 @@ class BPSConfig:
     """evaluation episodes after every real episode (fixed seeds)"""
     eval_particles: int = 100
     """particles of the incumbent and restart checks and of the logged imagined return"""
+    snapshot_particles: int | None = None
+    """with ``cmaes.snapshots`` > 1: particles of a first round of the restart judge, which
+    picks each search's best vector (its reported one or an earlier snapshot) on one fresh
+    draw, before the judge compares one vector per search on ``eval_particles``. Why: the
+    judge's tracked rollouts over the episode cost the same per vector, and a full judge of
+    every snapshot cost 1.3x a Pendulum run (docs/findings.md). None: every vector judged on
+    ``eval_particles`` at once. Not in the thesis"""
 
     def __post_init__(self) -> None:
         if isinstance(self.cmaes, dict):
@@ -316,7 +323,7 @@ class BPSConfig:
             "particles": 1, "features": 1, "reward_features": 1, "fit_iterations": 0,
             "eval_episodes": 0, "eval_particles": 1, "restarts": 0, "max_episode_steps": 1,
             "incumbent_horizon": 1, "belief_dim": 1, "feature_draws": 1, "action_repeat": 1,
-            "horizon_max": 1,
+            "horizon_max": 1, "snapshot_particles": 1,
         }  # fmt: skip
         for name, low in lows.items():
             value = getattr(self, name)
@@ -326,6 +333,18 @@ class BPSConfig:
             if getattr(self, name) < self.feature_draws:
                 raise ValueError(
                     f"{name} ({getattr(self, name)}) must be >= feature_draws "
+                    f"({self.feature_draws}): every feature draw needs a particle"
+                )
+        if self.snapshot_particles is not None:
+            if self.cmaes.snapshots == 1:
+                raise ValueError(
+                    f"snapshot_particles={self.snapshot_particles} screens CMA-ES snapshots, and "
+                    "cmaes.snapshots=1 hands the judge none: set cmaes.snapshots > 1 or drop "
+                    "snapshot_particles"
+                )
+            if self.snapshot_particles < self.feature_draws:
+                raise ValueError(
+                    f"snapshot_particles ({self.snapshot_particles}) must be >= feature_draws "
                     f"({self.feature_draws}): every feature draw needs a particle"
                 )
         if self.max_episode_steps is not None and self.max_episode_steps % self.action_repeat:

@@ -154,10 +154,12 @@ class PolicySearch:
             scalars["cmaes/continued_start_steps"] = chains[0].mean_steps
         return theta, scalars
 
-    def judge(self, thetas: list[Tensor], engine: RolloutEngine) -> Tensor:
-        """Imagined returns ``(len(thetas), eval_particles)`` of flat policies on one fresh
-        draw of start states and noise."""
-        P = self.config.eval_particles
+    def judge(
+        self, thetas: list[Tensor], engine: RolloutEngine, particles: int | None = None
+    ) -> Tensor:
+        """Imagined returns ``(len(thetas), P)`` of flat policies on one fresh draw of start
+        states and noise, ``P = particles`` (None: ``config.eval_particles``)."""
+        P = self.config.eval_particles if particles is None else particles
         s0 = self.sample_starts(P, self.generator)
         noise = engine.draw_noise(P, self.generator)
         stacked = torch.stack([torch.as_tensor(t) for t in thetas]).to(engine.device, torch.float64)
@@ -230,7 +232,31 @@ class PolicySearch:
         draw: ``pools[0]`` is the warm-started search's, then one per restart
         (``config.restarts``); each lists the search's reported vector first, then its earlier
         distribution means (``config.cmaes.snapshots``). Ties go to the earliest listed, the
-        warm-started search's reported vector first."""
+        warm-started search's reported vector first.
+
+        With ``config.snapshot_particles``, a first round on that many particles (its own fresh
+        draw) keeps each search's best vector, and the judge then compares those alone on
+        ``eval_particles`` (a single search: its first round decides); the returns in the
+        scalars are the deciding round's."""
+        screen = self.config.snapshot_particles
+        snapshots = any(len(p) > 1 for p in pools)
+        screened = screen is not None and snapshots
+        picks = [0] * len(pools)  # per search: the index of the vector it enters the judge with
+        if screened:
+            rets = self.judge([t for pool in pools for t in pool], engine, screen).mean(-1)
+            start = 0
+            for k, pool in enumerate(pools):
+                r = torch.nan_to_num(rets[start : start + len(pool)], nan=-math.inf)
+                picks[k] = int(r.argmax())  # the first maximum: the reported vector wins ties
+                start += len(pool)
+            if len(pools) == 1:
+                theta = pools[0][picks[0]].to(torch.float64)
+                return theta, {
+                    "cmaes/warm_search_return": float(rets[0]),
+                    "cmaes/took_restart": 0.0,
+                    "cmaes/took_snapshot": float(picks[0] != 0),
+                }
+            pools = [[pool[j]] for pool, j in zip(pools, picks)]
         flat = [t for pool in pools for t in pool]
         rets = self.judge(flat, engine).mean(-1).tolist()
         finite = [r if math.isfinite(r) else -math.inf for r in rets]
@@ -240,8 +266,8 @@ class PolicySearch:
         scalars = {"cmaes/warm_search_return": rets[0], "cmaes/took_restart": float(i >= n_warm)}
         if len(pools) > 1:
             scalars["cmaes/best_restart_return"] = max(finite[n_warm:])
-        if any(len(p) > 1 for p in pools):
-            scalars["cmaes/took_snapshot"] = float(i not in firsts)
+        if snapshots:  # screened: one vector per search here, picks[i] the winner's index
+            scalars["cmaes/took_snapshot"] = float(picks[i] != 0 if screened else i not in firsts)
         return flat[i].to(torch.float64), scalars
 
     def horizon_returns(

@@ -584,6 +584,55 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
     assert torch.equal(kept, restarts[0] if took else warm)
 
 
+def test_snapshot_screen_keeps_each_searchs_best_then_judges_one_per_search():
+    agent, config, n = _judged_agent()
+    search = agent.search
+    search.config = dataclasses.replace(
+        config, cmaes=dataclasses.replace(config.cmaes, snapshots=2), snapshot_particles=40
+    )
+    engine = agent.world.rollout_engine(agent.policy, 30, agent.device)
+    gen = torch.Generator().manual_seed(9)
+    pools = [list(torch.randn(3, n, generator=gen, dtype=torch.float64)) for _ in range(2)]
+
+    def returns(thetas, P):  # the slow, obvious judge: the same draws, one policy at a time
+        s0 = search.sample_starts(P, search.generator)
+        noise = engine.draw_noise(P, search.generator)
+        return [float(engine.evaluate(t.reshape(1, -1), s0, noise).returns[0]) for t in thetas]
+
+    state = search.generator.get_state()
+    first = returns([t for p in pools for t in p], 40)
+    picks = [int(np.argmax(first[:3])), int(np.argmax(first[3:]))]
+    second = returns([pools[0][picks[0]], pools[1][picks[1]]], config.eval_particles)
+    win = int(np.argmax(second))
+    search.generator.set_state(state)
+    calls = []
+    judge = search.judge
+    search.judge = lambda thetas, e, particles=None: (
+        calls.append((len(thetas), particles)) or judge(thetas, e, particles)
+    )
+    chosen, scalars = search.select_restart(pools, engine)
+    assert calls == [(6, 40), (2, None)]  # every vector on 40 particles, then one per search
+    assert torch.equal(chosen, pools[win][picks[win]])
+    assert scalars["cmaes/took_restart"] == float(win == 1)
+    assert scalars["cmaes/took_snapshot"] == float(picks[win] != 0)
+    assert scalars["cmaes/warm_search_return"] == pytest.approx(second[0], rel=1e-9)
+    # one search: its first round decides, and no second round runs
+    calls.clear()
+    search.generator.set_state(state)
+    chosen, scalars = search.select_restart(pools[:1], engine)
+    assert calls == [(3, 40)]
+    assert torch.equal(chosen, pools[0][picks[0]])
+    assert scalars["cmaes/took_snapshot"] == float(picks[0] != 0)
+    # no snapshots handed over (one vector per search): no first round
+    calls.clear()
+    search.select_restart([pools[0][:1], pools[1][:1]], engine)
+    assert calls == [(2, None)]
+    with pytest.raises(ValueError, match=r"snapshot_particles.*cmaes\.snapshots"):
+        tiny(snapshot_particles=10)
+    with pytest.raises(ValueError, match="snapshot_particles must be an integer >= 1"):
+        tiny(snapshot_particles=0, cmaes=CMAESConfig(popsize=4, generations=2, snapshots=2))
+
+
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0"])
 def test_lockstep_evaluation_equals_one_episode_after_another(env_id):
     config = tiny(env_id, max_episode_steps=60, eval_episodes=0)
