@@ -806,15 +806,18 @@ def bench_quickstart(args: argparse.Namespace) -> None:
     process each time: wall seconds from launch to exit, the checkpoint reload and its
     evaluation included. Beside it the same run with continued particles off, interleaved, to
     show what they cost. "final eval": the reloaded agent's evaluation mean return, one per
-    repeat (seed 0 each time)."""
+    repeat (seed 0 each time). ``--variant FLAGS`` (repeatable) times those train.py flags in
+    place of continued particles off."""
     import json
+    import shlex
     import subprocess
     import tempfile
 
     if args.envs != DEFAULT_ENVS:
         raise SystemExit("bench.py quickstart: drop --envs; the quickstart is Pendulum-v1's")
     train = Path(__file__).resolve().parent / "train.py"
-    variants = [("today's defaults", []), ("--continued-starts 0", ["--continued-starts", "0"])]
+    extra = args.variant or ["--continued-starts 0"]
+    variants = [("today's defaults", []), *((flags, shlex.split(flags)) for flags in extra)]
     times: dict[str, list[float]] = {name: [] for name, _ in variants}
     finals: dict[str, list[float]] = {name: [] for name, _ in variants}
     for _ in range(args.repeats):  # interleaved, so that a slow spell of the machine hits both
@@ -894,7 +897,15 @@ def main() -> int:
     p.add_argument("--envs", nargs="+", default=DEFAULT_ENVS)
     p.add_argument("--reference-candidates", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="processes, for 'workers'")
+    p.add_argument(
+        "--variant",
+        action="append",
+        help="for 'quickstart': train.py flags timed beside the defaults, e.g. "
+        "'--particles 10 --cmaes.generations 180' (repeatable; default '--continued-starts 0')",
+    )
     args = p.parse_args()
+    if args.variant and args.what != "quickstart":
+        p.error(f"--variant applies to 'quickstart', not {args.what!r}")
     torch.set_num_threads(args.threads)
     print(
         f"# {args.what}: torch {torch.__version__}, {args.threads} thread(s), "
