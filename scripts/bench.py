@@ -797,6 +797,12 @@ SECTIONS = [
         "ended --threads 1 --envs InvertedPendulumBulletEnv-v0 InvertedDoublePendulumBulletEnv-v0",
     ),
     ("quickstart", "The README's quickstart, wall time", "quickstart --repeats 3"),
+    (
+        "quickstart_generations",
+        "The quickstart with 10 particles for 180 CMA-ES generations (issue 17 candidates)",
+        "quickstart --repeats 2 --variant '--particles 10 --cmaes.generations 180' "
+        "--variant '--particles 10 --cmaes.generations 180 --incumbent-margin 2'",
+    ),
 ]
 
 
