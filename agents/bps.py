@@ -69,10 +69,13 @@ class BayesPolicySearchAgent:
             is refused.
         seed: seeds every random stream of the agent (``bayes_policy_search.seeding``).
         device: where rollouts run ("cpu", "cuda").
-        workers: CPU processes that share each CMA-ES generation's candidates (1: this one
-            only; BENCHMARKS.md has the speed-up); the same results up to the round-off of a
-            split batch (``bayes_policy_search.parallel``), and a rerun with the same workers
-            is exact. The policy, reward_fn and terminal_fn must then be picklable.
+        workers: CPU processes for the policy search (1: this one only; BENCHMARKS.md has
+            the speed-up): an epoch's CMA-ES searches (``config.restarts`` > 0) run side by
+            side, one per process, with the same results as in one process; a single search
+            shares each generation's candidates, the same results up to the round-off of a
+            split batch (``bayes_policy_search.parallel``); a rerun with the same workers is
+            exact. The policy, reward_fn, terminal_fn and start_state_fn must then be
+            picklable.
         tensorboard_log: a directory for TensorBoard events (None: no logging).
         tensorboard_figures: model pictures after every fit (about 0.5 s per episode);
             None: where matplotlib is installed.
@@ -143,7 +146,10 @@ class BayesPolicySearchAgent:
         self.workers = as_int("workers", workers, low=1)
         if self.workers > 1:
             w = self.world
-            check_shareable(self.device, self.policy, w.reward_fn, w.terminal_fn, w.boundary_fn)
+            check_shareable(
+                self.device, self.policy, w.reward_fn, w.terminal_fn, w.boundary_fn,
+                w.start_state_fn,
+            )  # fmt: skip
         self._pool: RolloutWorkers | None = None
         self.cmaes = CMAESTrainer(c.cmaes, self.seeds.int("cmaes") % 2**32)
         self.rollout_generator = self.seeds.torch("rollouts")
@@ -245,7 +251,7 @@ class BayesPolicySearchAgent:
         # no evidence chose, so there is no check
         check = c.keep_incumbent and self.num_episodes > c.random_episodes
         incumbent = self.world.incumbent_engine(self.policy, self.device) if check else None
-        if self.workers > 1:  # the candidates of each generation split over processes
+        if self.workers > 1:  # whole searches side by side, or a generation's candidates split
             self._pool = self._pool or RolloutWorkers(self.workers)
             shared = self._pool.share(engine)
             judge = shared if judge is engine else self._pool.share(judge, "judge")
@@ -259,6 +265,7 @@ class BayesPolicySearchAgent:
         theta, found = self.search.run(
             x0, engine, judge, check_incumbent=check, on_generation=self._on_generation,
             incumbent_engine=incumbent, last_episode=last,
+            sample_starts=self.world.start_sampler(),
         )  # fmt: skip
         self.policy.set_flat(theta)
         kept = found.get("cmaes/kept_incumbent", 0.0) == 1.0

@@ -13,6 +13,13 @@ over the whole batch (on Pendulum's thesis settings it does not, and learning is
 on MountainCar's it can, tests/test_parallel.py). A rerun with the same ``workers`` is exact.
 The workers run with the caller's torch thread count, so they pick the same history kernel.
 
+Where an epoch runs several CMA-ES searches (``config.restarts``), :meth:`SharedEngine.map`
+runs whole searches side by side instead, one per process, so that a generation costs no
+hand-off: at small batches (10 particles per candidate) splitting a generation saves little,
+since each process still pays every step's per-op cost. Each search draws from its own
+streams (:func:`bayes_policy_search.search.search_jobs`), so where a search runs does not
+change its result.
+
 With a float32 history, one chunk that is computed again in float64 (the trust check of
 :meth:`RolloutEngine.evaluate`) makes every chunk, in every process, float64 from then on, as
 the single-process engine does for the whole population.
@@ -23,6 +30,7 @@ from __future__ import annotations
 import multiprocessing
 import pickle
 import signal
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -52,6 +60,8 @@ def _worker_main(conn: Any, threads: int) -> None:  # pragma: no cover - runs in
             elif kind == "float64":
                 engines[msg[1]]._float64_fallback = True
                 conn.send(("ok",))
+            elif kind == "call":  # fn(engine, job, None), fn a module-level function
+                conn.send(("ok", msg[2](engines[msg[1]], msg[3], None)))
             elif kind == "evaluate":
                 res = engines[msg[1]].evaluate(msg[2], msg[3], msg[4])
                 conn.send(
@@ -65,10 +75,19 @@ def _worker_main(conn: Any, threads: int) -> None:  # pragma: no cover - runs in
             conn.send(("error", f"{type(exc).__name__}: {text}"))
 
 
+def _drain(conns: list[Any]) -> None:
+    """Read (and drop) one reply from each of ``conns`` after this process failed mid-call."""
+    for conn in conns:
+        try:
+            conn.recv()
+        except (EOFError, OSError):  # a worker the same Ctrl-C/SIGTERM stopped first
+            pass
+
+
 def check_shareable(device: torch.device, *objects: Any) -> bytes:
-    """The pickle of ``objects`` (the policy, reward and termination functions, or an engine
-    holding them), or a one-line ValueError where rollouts on ``device`` with them cannot go
-    to worker processes: not the CPU, or not picklable."""
+    """The pickle of ``objects`` (the policy, reward, termination and start-state functions,
+    or an engine holding them), or a one-line ValueError where rollouts on ``device`` with
+    them cannot go to worker processes: not the CPU, or not picklable."""
     if torch.device(device).type != "cpu":
         raise ValueError(f"workers > 1 runs rollouts on the CPU; device is {device}: use workers=1")
     try:
@@ -76,9 +95,9 @@ def check_shareable(device: torch.device, *objects: Any) -> bytes:
     except Exception as exc:
         text = (str(exc).splitlines() or [""])[0]
         raise ValueError(
-            f"workers > 1 sends the policy, reward_fn and terminal_fn to other processes, but "
-            f"they cannot be pickled ({type(exc).__name__}: {text}); define them at module "
-            f"level, or use workers=1"
+            f"workers > 1 sends the policy, reward_fn, terminal_fn and start_state_fn to other "
+            f"processes, but they cannot be pickled ({type(exc).__name__}: {text}); define "
+            f"them at module level, or use workers=1"
         ) from None
 
 
@@ -173,6 +192,32 @@ class SharedEngine:
     def __getattr__(self, name: str) -> Any:
         return getattr(self.engine, name)
 
+    def use_float64(self) -> None:
+        """From now on every process computes this engine's rollouts in float64."""
+        self.engine._float64_fallback = True
+        self._workers._send(self._workers._conns, ("float64", self._key))
+        self._workers._collect(self._workers._conns)
+
+    def map(self, fn: Callable[..., Any], jobs: list[Any], callback: Any = None) -> list[Any]:
+        """``[fn(engine, job, cb) for job in jobs]`` with the jobs side by side: in rounds of
+        ``workers`` jobs, the first of each round in this process (``cb = callback``), the
+        others in the workers (``cb = None``), each on its process's copy of the engine.
+        ``fn`` must be a module-level function and the jobs picklable."""
+        conns = self._workers._conns
+        out: list[Any] = []
+        for r in range(0, len(jobs), len(conns) + 1):
+            here, *there = jobs[r : r + len(conns) + 1]
+            used = conns[: len(there)]
+            for conn, job in zip(used, there):
+                conn.send(("call", self._key, fn, job))
+            try:
+                local = fn(self.engine, here, callback)
+            except BaseException:  # the workers' replies are read, so the pipes stay in step
+                _drain(used)
+                raise
+            out += [local, *(reply[1] for reply in self._workers._collect(used))]
+        return out
+
     def evaluate(
         self, thetas: Tensor, start_states: Tensor, noise: RolloutNoise, *, record: bool = False
     ) -> RolloutResult:
@@ -188,18 +233,12 @@ class SharedEngine:
         try:
             local = self.engine.evaluate(chunks[0], start_states, noise)
         except BaseException:  # the workers' replies are read, so the pipes stay in step
-            for conn in used:
-                try:
-                    conn.recv()
-                except (EOFError, OSError):  # a worker the same Ctrl-C/SIGTERM stopped first
-                    pass
+            _drain(used)
             raise  # what stopped this process, not a worker's EOF on the way out
         replies = self._workers._collect(used)
         reruns = [local.float64_rerun, *(r[3] for r in replies)]
         if any(reruns) and not all(reruns):  # float64 everywhere, as in one process
-            self.engine._float64_fallback = True
-            self._workers._send(conns, ("float64", self._key))
-            self._workers._collect(conns)
+            self.use_float64()
             return self.evaluate(thetas, start_states, noise)
         result = RolloutResult(
             torch.cat([local.returns, *(r[1] for r in replies)]),

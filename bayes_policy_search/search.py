@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -22,7 +23,8 @@ from bayes_policy_search.config import BPSConfig
 from bayes_policy_search.continued_starts import ContinuedStarts
 from bayes_policy_search.evaluation import Episode
 from bayes_policy_search.optim.cmaes import CMAESResult, CMAESTrainer
-from bayes_policy_search.rollout import RolloutEngine
+from bayes_policy_search.parallel import SharedEngine, check_shareable
+from bayes_policy_search.rollout import RolloutEngine, RolloutNoise
 
 StartSampler = Callable[[int, torch.Generator], Tensor]
 
@@ -67,69 +69,34 @@ class PolicySearch:
         on_generation: Callable[[dict[str, Any]], None] | None = None,
         incumbent_engine: RolloutEngine | None = None,
         last_episode: tuple[Tensor, float] | None = None,
+        sample_starts: StartSampler | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """CMA-ES from ``x0 (n,)`` (warm start) plus ``config.restarts`` searches from fresh
         weights on ``engine`` (whose ``horizon`` is this epoch's H), the best judged on
         ``judge_engine``; then, with ``check_incumbent``, the
         check against ``x0`` (run on ``incumbent_engine`` where given, and given
         ``last_episode``: see :meth:`incumbent_check`). Returns the chosen ``(n,)`` vector and
-        ``cmaes/*`` scalars."""
+        ``cmaes/*`` scalars.
+
+        ``sample_starts``: this epoch's start states for the searches (None: the one given at
+        construction); a picklable one (``WorldModel.start_sampler``) lets a
+        :class:`~bayes_policy_search.parallel.SharedEngine` run the searches side by side.
+        Each search draws from its own streams (:func:`search_jobs`), so the result is the
+        same wherever the searches run."""
         c = self.config
-        reruns = [0]
-        fixed = None
-        if c.fitness_draws == "search":
-            fixed = (
-                self.sample_starts(c.particles, self.generator),
-                engine.draw_noise(c.particles, self.generator),
-            )
-
-        chains: list[ContinuedStarts] = []
-
-        def new_fitness() -> Callable[[Tensor], Tensor]:
-            """The fitness of one CMA-ES search (its own continued particles, if any)."""
-            chain = None
-            if c.continued_starts > 0:
-                chain = ContinuedStarts(
-                    c.continued_particles, engine.horizon, self.episode_steps, self.generator
-                )
-                chains.append(chain)
-
-            def fitness(thetas: Tensor) -> Tensor:
-                if fixed is not None:
-                    s0, noise = fixed
-                elif chain is not None:
-                    s0 = chain.starts(self.sample_starts, c.particles)
-                    noise = engine.draw_noise(c.particles, self.generator)
-                else:
-                    s0 = self.sample_starts(c.particles, self.generator)
-                    noise = engine.draw_noise(c.particles, self.generator)
-                weights = None
-                if chain is not None and c.continued_weights == "discount":
-                    weights = chain.weights(c.particles, c.gamma)  # before advance moves on
-                thetas = thetas.to(engine.device)
-                res = engine.evaluate(thetas, s0, noise)
-                reruns[0] += res.float64_rerun
-                returns = res.returns.to(torch.float64)
-                if weights is not None:
-                    w = weights.to(res.particle_returns.device)
-                    returns = (res.particle_returns.to(torch.float64) * w).sum(-1) / w.sum()
-                if chain is not None:  # the best candidate's particles go on from here
-                    best = int(torch.nan_to_num(returns, nan=-math.inf).argmax())
-                    chain.advance(res.end_states[best].cpu(), res.alive[best].cpu())
-                return returns
-
-            return fitness
-
-        start = x0.detach().cpu().numpy()
-        result = self.cmaes.optimize(new_fitness(), start, callback=on_generation)
-        pools = [_judged_vectors(result)]  # per search: its reported vector, then earlier means
-        for _ in range(c.restarts):
-            r = self.cmaes.optimize(
-                new_fitness(), self.cmaes.random_start(start.shape[0]), callback=on_generation
-            )
-            pools.append(_judged_vectors(r))
-            if r.best_fitness > result.best_fitness:
-                result = r  # the logged fitness scalars follow the best search
+        sampler = self.sample_starts if sample_starts is None else sample_starts
+        jobs = search_jobs(self, x0, sampler, engine)
+        outcomes = _run_jobs(jobs, engine, on_generation)
+        result = outcomes[0].result
+        for o in outcomes[1:]:
+            if o.result.best_fitness > result.best_fitness:
+                result = o.result  # the logged fitness scalars follow the best search
+        if any(o.float64 for o in outcomes) and not _float64(engine):
+            if isinstance(engine, SharedEngine):  # the rest of the epoch in float64, as one
+                engine.use_float64()  # search that fell back makes it in one process
+            else:
+                engine._float64_fallback = True
+        pools = [_judged_vectors(o.result) for o in outcomes]  # per search: reported, earlier
         theta = pools[0][0]
         scalars: dict[str, float] = {}
         if sum(len(p) for p in pools) > 1:
@@ -147,11 +114,11 @@ class PolicySearch:
                 "cmaes/mean_fitness": last["mean"],
                 "cmaes/sigma": last["sigma"],
                 "cmaes/nonfinite": float(sum(h["n_nonfinite"] for h in result.history)),
-                "cmaes/float64_reruns": float(reruns[0]),
+                "cmaes/float64_reruns": float(sum(o.reruns for o in outcomes)),
             }
         )
-        if chains:  # imagined steps behind the warm search's continued particles at its end
-            scalars["cmaes/continued_start_steps"] = chains[0].mean_steps
+        if c.continued_starts > 0:  # imagined steps behind the warm search's continued
+            scalars["cmaes/continued_start_steps"] = outcomes[0].continued_steps  # particles
         return theta, scalars
 
     def judge(
@@ -287,3 +254,151 @@ class PolicySearch:
         noise = engine.draw_noise(P, self.generator)
         starts = s0.reshape(1, -1).expand(P, -1).to(torch.float64)
         return float(engine.evaluate(theta.reshape(1, -1), starts, noise).returns[0])
+
+
+@dataclass
+class SearchJob:
+    """One CMA-ES search of an epoch and every stream it draws from (picklable, so that it
+    can run in a worker process)."""
+
+    x0: np.ndarray  # (n,) its start: the previous policy, or fresh weights for a restart
+    trainer: CMAESTrainer  # its own (CMAESTrainer.spawn: its own RandomState)
+    torch_seed: int  # its own generator of start states, rollout noise and continued slots
+    config: BPSConfig
+    sample_starts: StartSampler
+    episode_steps: int | None
+    fixed: tuple[Tensor, RolloutNoise] | None  # config.fitness_draws = "search": shared draws
+    float64: bool  # the engine's float64 fallback as the epoch's searches start
+
+
+@dataclass
+class SearchOutcome:
+    """What one :class:`SearchJob` returns."""
+
+    result: CMAESResult
+    reruns: int  # generations computed again in float64
+    continued_steps: float  # ContinuedStarts.mean_steps at its end (0 without)
+    entries: list[dict[str, Any]]  # its generations' callback entries, in order
+    called_back: bool  # the entries went to a callback as they came
+    float64: bool  # the engine ran in float64 at its end
+
+
+def _float64(engine: Any) -> bool:
+    """Whether ``engine`` computes its rollouts in float64 after a float32 history was not
+    trusted (``RolloutEngine.evaluate``; False for an engine without that fallback)."""
+    return bool(getattr(engine, "_float64_fallback", False))
+
+
+def search_jobs(
+    search: PolicySearch, x0: Tensor, sampler: StartSampler, engine: RolloutEngine
+) -> list[SearchJob]:
+    """The epoch's searches: the warm start at ``x0`` then ``config.restarts`` from fresh
+    weights. Every draw from the agent's streams happens here, in this order: the shared
+    fitness draws (``fitness_draws = "search"``) and each search's torch seed from
+    ``search.generator``, the restarts' fresh weights and each search's trainer
+    (:meth:`CMAESTrainer.spawn`) from the trainer's RNG. A search then draws only from its own
+    streams, so searches are independent of one another and of where they run."""
+    c = search.config
+    fixed = None
+    if c.fitness_draws == "search":
+        fixed = (
+            sampler(c.particles, search.generator),
+            engine.draw_noise(c.particles, search.generator),
+        )
+    start = x0.detach().cpu().numpy().astype(np.float64)
+    starts = [start] + [search.cmaes.random_start(start.shape[0]) for _ in range(c.restarts)]
+    return [
+        SearchJob(
+            x0=x,
+            trainer=search.cmaes.spawn(),
+            torch_seed=int(torch.randint(2**62, (1,), generator=search.generator)),
+            config=c,
+            sample_starts=sampler,
+            episode_steps=search.episode_steps,
+            fixed=fixed,
+            float64=_float64(engine),
+        )
+        for x in starts
+    ]
+
+
+def _run_jobs(
+    jobs: list[SearchJob],
+    engine: RolloutEngine,
+    callback: Callable[[dict[str, Any]], None] | None,
+) -> list[SearchOutcome]:
+    """The jobs' outcomes in order: side by side where ``engine`` is shared and there are
+    several (the generation entries of those run elsewhere reach ``callback`` after their
+    round), else one after the other here (a single search splits its generations)."""
+    if isinstance(engine, SharedEngine) and len(jobs) > 1:
+        try:
+            check_shareable(engine.device, jobs)
+        except ValueError:  # e.g. a lambda start_state_fn: the same results, in this process
+            return [run_search(engine.engine, job, callback) for job in jobs]
+        outcomes = engine.map(run_search, jobs, callback)
+        if callback is not None:
+            for o in outcomes:
+                for entry in [] if o.called_back else o.entries:
+                    callback(entry)
+        return outcomes
+    return [run_search(engine, job, callback) for job in jobs]
+
+
+def run_search(
+    engine: RolloutEngine,
+    job: SearchJob,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> SearchOutcome:
+    """One CMA-ES search (``job.trainer``'s generations) on ``engine``, the
+    fitness the mean imagined return (thesis eq. 3.3) over ``config.particles`` particles,
+    on common random numbers within each generation, with continued particles where
+    ``config.continued_starts`` > 0."""
+    c = job.config
+    if _float64(engine) != job.float64:  # as the epoch's searches started
+        engine._float64_fallback = job.float64
+    generator = torch.Generator().manual_seed(job.torch_seed)
+    sample = job.sample_starts
+    chain = None
+    if c.continued_starts > 0:
+        chain = ContinuedStarts(c.continued_particles, engine.horizon, job.episode_steps, generator)
+    reruns = [0]
+
+    def fitness(thetas: Tensor) -> Tensor:
+        if job.fixed is not None:
+            s0, noise = job.fixed
+        elif chain is not None:
+            s0 = chain.starts(sample, c.particles)
+            noise = engine.draw_noise(c.particles, generator)
+        else:
+            s0 = sample(c.particles, generator)
+            noise = engine.draw_noise(c.particles, generator)
+        weights = None
+        if chain is not None and c.continued_weights == "discount":
+            weights = chain.weights(c.particles, c.gamma)  # before advance moves on
+        res = engine.evaluate(thetas.to(engine.device), s0, noise)
+        reruns[0] += res.float64_rerun
+        returns = res.returns.to(torch.float64)
+        if weights is not None:
+            w = weights.to(res.particle_returns.device)
+            returns = (res.particle_returns.to(torch.float64) * w).sum(-1) / w.sum()
+        if chain is not None:  # the best candidate's particles go on from here
+            best = int(torch.nan_to_num(returns, nan=-math.inf).argmax())
+            chain.advance(res.end_states[best].cpu(), res.alive[best].cpu())
+        return returns
+
+    entries: list[dict[str, Any]] = []
+
+    def record(entry: dict[str, Any]) -> None:
+        entries.append(entry)
+        if callback is not None:
+            callback(entry)
+
+    result = job.trainer.optimize(fitness, job.x0, callback=record)
+    return SearchOutcome(
+        result=result,
+        reruns=reruns[0],
+        continued_steps=chain.mean_steps if chain is not None else 0.0,
+        entries=entries,
+        called_back=callback is not None,
+        float64=_float64(engine),
+    )

@@ -47,6 +47,36 @@ class BeliefState:
         return self.beliefs[0].batch
 
 
+@dataclasses.dataclass(frozen=True)
+class StartStates:
+    """Start states of imagined rollouts (:meth:`WorldModel.start_sampler`): ``(num,
+    generator) -> (num, S)`` float64. ``start_state_fn`` draws the reset distribution (None:
+    the real episodes' first states ``init (E, S)``, uniformly); ``round(num *
+    visited_fraction)`` of them are then ``visited (V, S)`` states, where there are any."""
+
+    start_state_fn: Callable[[int, torch.Generator], Tensor] | None
+    init: Tensor | None
+    visited: Tensor | None
+    visited_fraction: float
+
+    def __call__(self, num: int, generator: torch.Generator) -> Tensor:
+        n_visited = round(num * self.visited_fraction) if self.visited is not None else 0
+        n_init = num - n_visited
+        parts = []
+        if n_init > 0:
+            if self.start_state_fn is not None:
+                parts.append(self.start_state_fn(n_init, generator).to(torch.float64))
+            elif self.init is None:
+                raise ValueError("no start states yet: run an episode or give a start_state_fn")
+            else:
+                idx = torch.randint(len(self.init), (n_init,), generator=generator)
+                parts.append(self.init[idx])
+        if n_visited > 0:
+            idx = torch.randint(len(self.visited), (n_visited,), generator=generator)
+            parts.append(self.visited[idx])
+        return torch.cat(parts, 0)
+
+
 class WorldModel:
     """Dynamics (``[s, a] -> s'``) and, with ``config.reward == "learned"``, reward regressors
     on all real transitions so far.
@@ -469,27 +499,24 @@ class WorldModel:
         return torch.as_tensor(obs[0], dtype=torch.float64), real
 
     def sample_start_states(self, num: int, generator: torch.Generator) -> Tensor:
-        """``(num, S)`` start states of imagined rollouts: draws of the reset distribution
-        (Algorithm 2, line 2), of which a fraction ``config.visited_starts`` are replaced by
-        states the policy visited in its real episodes (random episodes excluded) at step H
-        (:attr:`horizon`) or later: the states that reset starts do not reach within the
-        horizon. Until a policy episode lasts past H, every start is a reset draw."""
+        """``(num, S)`` start states of imagined rollouts: :meth:`start_sampler` drawn now."""
+        return self.start_sampler()(num, generator)
+
+    def start_sampler(self) -> StartStates:
+        """The start states of imagined rollouts on today's data, as a picklable sampler
+        (worker processes draw from it): draws of the reset distribution (Algorithm 2, line
+        2), of which a fraction ``config.visited_starts`` are replaced by states the policy
+        visited in its real episodes (random episodes excluded) at step H (:attr:`horizon`) or
+        later: the states that reset starts do not reach within the horizon. Until a policy
+        episode lasts past H, every start is a reset draw."""
         c = self.config
         late = [o[self.horizon :] for o in self.data["obs"][c.random_episodes :]]
         policy_obs = [o for o in late if len(o)]
-        n_visited = round(num * c.visited_starts) if policy_obs else 0
-        n_init = num - n_visited
-        parts = []
-        if n_init > 0:
-            if self.start_state_fn is not None:
-                parts.append(self.start_state_fn(n_init, generator).to(torch.float64))
-            else:
-                init = torch.as_tensor(np.stack([o[0] for o in self.data["obs"]]))
-                parts.append(init[torch.randint(len(init), (n_init,), generator=generator)])
-        if n_visited > 0:
-            visited = torch.as_tensor(np.concatenate(policy_obs, 0))
-            parts.append(visited[torch.randint(len(visited), (n_visited,), generator=generator)])
-        return torch.cat(parts, 0)
+        init = None
+        if self.start_state_fn is None and self.data["obs"]:
+            init = torch.as_tensor(np.stack([o[0] for o in self.data["obs"]]))
+        visited = torch.as_tensor(np.concatenate(policy_obs, 0)) if policy_obs else None
+        return StartStates(self.start_state_fn, init, visited, c.visited_starts)
 
     # ------------------------------------------------------------------ real-episode beliefs
     def initial_beliefs(self, batch: int | None = None) -> list[DenseBelief]:

@@ -169,6 +169,9 @@ class _RecordingTrainer:
     def __init__(self, thetas: torch.Tensor, generations: int) -> None:
         self.thetas, self.generations, self.seen = thetas, generations, []
 
+    def spawn(self):  # the epoch's one search records here
+        return self
+
     def optimize(self, fitness_fn, x0, callback=None):
         for _ in range(self.generations):
             self.seen.append(fitness_fn(self.thetas.clone()))

@@ -1,6 +1,9 @@
-"""Worker processes sharing a generation's candidates give the single-process results."""
+"""Worker processes running an epoch's searches side by side, or sharing a generation's
+candidates, give the single-process results."""
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
@@ -16,9 +19,14 @@ def _history(agent):
     return [[h.get(k) for k in keys] for h in agent.history]
 
 
-def _learn(env_id, workers, **kw):
+def _learn(env_id, workers, events=None, **kw):
     config = tiny(env_id, episodes=3, restarts=1, max_episode_steps=30, **kw)
-    agent = BayesPolicySearchAgent(env_id, config, seed=2, workers=workers)
+
+    def callback(event, info):
+        if events is not None and event == "generation":
+            events.append((info["episode"], info["generation"], info["fitness"].tolist()))
+
+    agent = BayesPolicySearchAgent(env_id, config, seed=2, workers=workers, callback=callback)
     try:
         return agent.learn()
     finally:
@@ -31,9 +39,12 @@ def test_two_workers_learn_what_one_does():
     machine's BLAS. Each candidate's rollout is computed alone, but a GEMM over a chunk may
     round differently from one over the whole batch (MountainCar below), so the promise is
     round-off per generation; what is exact is a rerun with the same workers."""
-    one, two = _learn("Pendulum-v1", 1), _learn("Pendulum-v1", 2)
+    events_one, events_two = [], []
+    one, two = _learn("Pendulum-v1", 1, events_one), _learn("Pendulum-v1", 2, events_two)
     assert _history(two) == _history(one)
     assert torch.equal(two.policy.get_flat(), one.policy.get_flat())
+    # the restart ran in the worker: its generations reach the callback after it, in order
+    assert events_two == events_one and len(events_one) == 2 * 2 * one.config.cmaes.generations
     mc = [_learn("MountainCarContinuous-v0", w) for w in (2, 2, 1)]
     assert _history(mc[0]) == _history(mc[1])  # the same workers: identical
     first = [h[0]["cmaes/best_fitness"] for h in (mc[0].history[1:], mc[2].history[1:])]
@@ -80,6 +91,7 @@ def test_bad_workers_are_one_line_errors():
         (dict(workers=0), "workers must be"),
         (dict(workers=2.5), "workers must be an integer"),
         (dict(workers=2, reward_fn=reward), "cannot be pickled"),
+        (dict(workers=2, start_state_fn=lambda P, g: torch.zeros(P, 3)), "cannot be pickled"),
     ]
     for kwargs, message in cases:
         config = tiny(reward="auto") if "reward_fn" in kwargs else tiny()
@@ -90,6 +102,26 @@ def test_bad_workers_are_one_line_errors():
         check_shareable(torch.device("cuda"), None)  # the agent checks its device first
     with pytest.raises(ValueError, match="workers >= 2"):
         RolloutWorkers(1)
+
+
+def _where(engine, job, callback):  # a module-level job: the workers import it
+    return job, os.getpid(), callback
+
+
+def test_map_runs_jobs_side_by_side_one_per_process_in_order():
+    """Rounds of ``workers`` jobs: the first of each here (with the callback), the others in
+    the workers; the outcomes in the jobs' order."""
+    agent = BayesPolicySearchAgent("Pendulum-v1", tiny(episodes=1), seed=0).learn()
+    agent.world.fit()
+    engine, _ = agent.world.search_engines(agent.policy, agent.device)
+    pool = RolloutWorkers(2)
+    try:
+        out = pool.share(engine).map(_where, ["a", "b", "c"], callback="cb")
+    finally:
+        pool.close()
+    assert [o[0] for o in out] == ["a", "b", "c"]
+    assert [o[2] for o in out] == ["cb", None, "cb"]
+    assert out[0][1] == out[2][1] == os.getpid() != out[1][1]
 
 
 def test_checkpoint_holds_no_workers(tmp_path):
@@ -181,6 +213,19 @@ class _DeadWorker:
 class _InterruptedEngine:
     def evaluate(self, thetas, start_states, noise, record=False):
         raise KeyboardInterrupt
+
+
+def _interrupted(engine, job, callback):
+    raise KeyboardInterrupt
+
+
+def test_an_interrupt_during_a_search_is_not_masked_by_a_stopped_worker():
+    pool = RolloutWorkers.__new__(RolloutWorkers)  # no processes: the pipe is a stand-in
+    pool._conns, pool._procs = [_DeadWorker()], []
+    shared = SharedEngine(_InterruptedEngine(), pool, "search")
+    with pytest.raises(KeyboardInterrupt):
+        shared.map(_interrupted, ["warm", "restart"])
+    assert pool._conns[0].sent == ["call"]
 
 
 def test_an_interrupt_during_a_generation_is_not_masked_by_a_stopped_worker():

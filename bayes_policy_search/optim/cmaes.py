@@ -240,6 +240,13 @@ class CMAESTrainer:
         restart (the seed code started CMA-ES from N(0, 1) weights)."""
         return std * self._rng.randn(int(n))
 
+    def spawn(self) -> CMAESTrainer:
+        """A trainer with this one's config and device and a RandomState seeded by a draw
+        from this one's: searches that run side by side (or in another process) each draw
+        from their own, and the whole run stays reproducible from ``seed``."""
+        seed = int(self._rng.randint(2**32, dtype=np.uint64))
+        return CMAESTrainer(self.config, seed, self.device)
+
     @staticmethod
     def _evaluate(
         fitness_fn: Callable[[torch.Tensor], torch.Tensor], thetas: torch.Tensor, gen: int
