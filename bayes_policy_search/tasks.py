@@ -268,7 +268,15 @@ THESIS_TASKS: dict[str, Task] = {
             # we act in the env's [-2, 2], as gymnasium's Pendulum-v0 and -v1 both define it
             settings={
                 "horizon": 35,
-                "particles": 30,
+                # Deviation: the thesis's 30 particles for 60 CMA-ES generations, spent instead
+                # on 3x the generations at 10 particles (the same imagined particle-steps), with
+                # a replacement in the incumbent check needing 2 standard errors: over seeds
+                # 40-69 reach -200 by episode 3 on 17/30 against 9/30, stays through 10 on
+                # 11/30 against 9/30; the quickstart 1.12x (docs/findings.md;
+                # pendulum_particles_10_generations_180_margin_2_seeds_40_59, _60_69)
+                "particles": 10,
+                "cmaes": {"generations": 180},
+                "incumbent_margin": 2.0,
                 # Thesis ambiguity: 4.1.3 says 50 SE features per dynamics output, and also that
                 # the dynamics model "remain[s] unchanged" from 4.1.2's, one BLR model of the next
                 # state with 256 features. We keep 50 per output: 4.1.2's model (features=256,
@@ -282,9 +290,9 @@ THESIS_TASKS: dict[str, Task] = {
                 # (below); MountainCar keeps 0: it changed no count at 1.9x the time, and the
                 # double pendulum: not measured (docs/findings.md; mountaincar_restarts_1)
                 "restarts": 1,
-                # 8 of the 30 particles go on where the previous generation's best left its
-                # particles, so the fitness sees the steps past H = 35 where the models predict
-                # failures: reach by 3 / stays through 10 on 13/10 of 20 seeds against 5/3
+                # a quarter of the particles (8 of 30 when measured, 2 of 10 now) go on where
+                # the previous generation's best left its particles, so the fitness sees the
+                # steps past H = 35 where the models predict failures: reach by 3 / stays through 10 on 13/10 of 20 seeds against 5/3
                 # (docs/findings.md; pendulum_continued_starts*). MountainCar and
                 # InvertedPendulum share it (the latter with a check over its episode); the
                 # double pendulum keeps 0: on its new seeds 10-15 it reached 9100 by episode

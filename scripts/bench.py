@@ -9,6 +9,7 @@
     python scripts/bench.py evaluation --threads 1   # evaluation episodes, lockstep vs not
     python scripts/bench.py pilco --threads 1        # PILCO's exact GP: time against data size
     python scripts/bench.py workers --threads 1      # a generation over 2 processes vs 1
+    python scripts/bench.py searches --threads 1     # an epoch's searches side by side
     python scripts/bench.py quickstart --repeats 3   # the README's quickstart, wall seconds
     python scripts/bench.py ended --threads 1 --envs InvertedPendulumBulletEnv-v0
                                                      # skipping ended particles' histories
@@ -337,6 +338,82 @@ def bench_workers(args: argparse.Namespace) -> None:
                 f"| {env_id} | {C} x {P} x {H} | {one:.1f} | {two:.1f} | {one / two:.2f}x | "
                 f"{diff:.1e} |"
             )
+    finally:
+        pool.close()
+
+
+def _searches_times(engine, shared, make_jobs, repeats: int) -> tuple[dict, bool]:
+    """Median seconds of one epoch's searches (``make_jobs()``) in one process, with each
+    generation split over the workers, and side by side; and whether side by side gives the
+    one-process final means bit for bit."""
+    from bayes_policy_search.search import run_search
+
+    variants = {
+        "one": lambda: [run_search(engine, j) for j in make_jobs()],
+        "split": lambda: [run_search(shared, j) for j in make_jobs()],
+        "side": lambda: shared.map(run_search, make_jobs()),
+    }
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    means: dict[str, list] = {}
+    for _ in range(repeats):  # interleaved, so that a slow spell of the machine hits all
+        for k, run in variants.items():
+            t0 = time.perf_counter()
+            out = run()
+            times[k].append(time.perf_counter() - t0)
+            means[k] = [o.result.theta for o in out]
+    same = all(np.array_equal(a, b) for a, b in zip(means["one"], means["side"], strict=True))
+    return {k: statistics.median(t) for k, t in times.items()}, same
+
+
+def bench_searches(args: argparse.Namespace) -> None:
+    """One epoch's CMA-ES searches (Pendulum: the warm start and one restart, belief tracking
+    on), from the same jobs (:func:`bayes_policy_search.search.search_jobs`): in this process
+    alone, each generation split over ``--workers`` processes, and the searches side by side,
+    one per process (``SharedEngine.map``, the agent's path with restarts), interleaved; at
+    the thesis's 30 particles x 60 generations and at Pendulum's 10 x 180 (the same
+    particle-steps).
+    "same result": the side-by-side searches' final means equal the one-process ones."""
+    import dataclasses
+    import functools
+
+    from bayes_policy_search import kernels
+    from bayes_policy_search.optim.cmaes import CMAESTrainer
+    from bayes_policy_search.parallel import RolloutWorkers
+    from bayes_policy_search.search import PolicySearch, search_jobs
+
+    def make_jobs(cfg, agent, engine):
+        sampler = agent.world.start_sampler()
+        search = PolicySearch(
+            cfg, CMAESTrainer(cfg.cmaes, 0), torch.Generator().manual_seed(0), sampler,
+            agent.search.episode_steps,
+        )  # fmt: skip
+        return search_jobs(search, agent.policy.get_flat(), sampler, engine)
+
+    kernels.warm_up()
+    pool = RolloutWorkers(args.workers)
+    print(
+        f"| env | searches x C x P x H x generations | 1 process s | generations split over "
+        f"{args.workers} s | searches side by side s | speed-up split | speed-up side by side "
+        "| same result |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    try:
+        for env_id in args.envs:
+            agent, *_ = fitted_population(env_id)
+            engine, _ = agent.world.search_engines(agent.policy, agent.device)
+            shared = pool.share(engine)
+            base = agent.config
+            for particles, generations in ((30, 60), (10, 180)):
+                cmaes = dataclasses.replace(base.cmaes, generations=generations)
+                cfg = dataclasses.replace(base, particles=particles, cmaes=cmaes)
+                jobs = functools.partial(make_jobs, cfg, agent, engine)
+                t, same = _searches_times(engine, shared, jobs, args.repeats)
+                print(
+                    f"| {env_id} | {len(jobs())} x {cmaes.popsize} x {particles} x "
+                    f"{engine.horizon} x {generations} | {t['one']:.1f} | {t['split']:.1f} | "
+                    f"{t['side']:.1f} | {t['one'] / t['split']:.2f}x | "
+                    f"{t['one'] / t['side']:.2f}x | {'yes' if same else 'no'} |"
+                )
     finally:
         pool.close()
 
@@ -790,6 +867,11 @@ SECTIONS = [
     ),
     ("scaling", "Time against C x P, H and D (docs/scaling.png)", "scaling --threads 1"),
     ("workers", "One generation split over two processes", "workers --threads 1"),
+    (
+        "searches",
+        "An epoch's two searches side by side in two processes",
+        "searches --threads 1 --repeats 3 --envs Pendulum-v1",
+    ),
     ("pilco", "PILCO: GP fit and policy objective against the data size", "pilco --threads 1"),
     (
         "ended",
@@ -799,9 +881,10 @@ SECTIONS = [
     ("quickstart", "The README's quickstart, wall time", "quickstart --repeats 3"),
     (
         "quickstart_generations",
-        "The quickstart with 10 particles for 180 CMA-ES generations (issue 17 candidates)",
-        "quickstart --repeats 2 --variant '--particles 10 --cmaes.generations 180' "
-        "--variant '--particles 10 --cmaes.generations 180 --incumbent-margin 2'",
+        "The quickstart with 10 particles for 180 CMA-ES generations, or with snapshots "
+        "(issue 17 candidates)",
+        "quickstart --repeats 2 --variant '--particles 10 --cmaes.generations 180 "
+        "--incumbent-margin 2' --variant '--cmaes.snapshots 6'",
     ),
 ]
 
@@ -894,6 +977,7 @@ def main() -> int:
             "evaluation",
             "pilco",
             "workers",
+            "searches",
             "quickstart",
             "ended",
         ],
@@ -902,7 +986,7 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--envs", nargs="+", default=DEFAULT_ENVS)
     p.add_argument("--reference-candidates", type=int, default=2)
-    p.add_argument("--workers", type=int, default=2, help="processes, for 'workers'")
+    p.add_argument("--workers", type=int, default=2, help="processes, for 'workers' and 'searches'")
     p.add_argument(
         "--variant",
         action="append",
@@ -927,6 +1011,7 @@ def main() -> int:
         "evaluation": bench_evaluation,
         "pilco": bench_pilco,
         "workers": bench_workers,
+        "searches": bench_searches,
         "quickstart": bench_quickstart,
         "ended": bench_ended,
     }[args.what](args)
