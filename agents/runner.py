@@ -65,7 +65,9 @@ def resolve_config(spec: ExperimentSpec) -> tuple[Any, dict[str, Any]]:
             from bayes_policy_search.config import thesis_config
         from bayes_policy_search.tasks import resolve_episode_horizon
 
-        base = thesis_config(spec.env)
+        # without the incumbent check, the task's own settings of it go too (Task.config)
+        off = {"keep_incumbent": False} if spec.overrides.get("keep_incumbent") is False else {}
+        base = thesis_config(spec.env, **off)
         cls: Any = type(base)  # BPSConfig
         merged = merge_overrides(base.to_dict(), spec.overrides, cls, where)
         merged["episodes"] = spec.episodes

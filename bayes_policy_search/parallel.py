@@ -1,4 +1,5 @@
-"""Worker processes that share each CMA-ES generation's candidates (one run on several cores).
+"""Worker processes for one run's policy search: whole searches side by side, or each
+generation's candidates shared (one run on several cores).
 
 :class:`RolloutWorkers` starts ``workers - 1`` persistent processes (spawn context: the same on
 Linux, macOS and Windows, and nothing global is changed). Once per epoch

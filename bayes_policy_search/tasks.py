@@ -50,6 +50,16 @@ __all__ = [
 ]
 
 
+# the settings of the incumbent check that keep_incumbent=False turns off (BPSConfig refuses
+# them without it)
+_INCUMBENT_CHECK_SETTINGS = (
+    "incumbent_margin",
+    "incumbent_tolerance",
+    "incumbent_own_fit",
+    "incumbent_bias_correction",
+)
+
+
 def _frozen(d: Mapping[str, Any] | None) -> Mapping[str, Any]:
     return MappingProxyType(dict(d or {}))
 
@@ -156,8 +166,13 @@ class Task:
     def config(self, **overrides: Any) -> BPSConfig:
         """The thesis settings of this task with ``overrides`` (fields of BPSConfig). A
         nested config given as a dict (``cmaes={"generations": 30}``) is merged into the
-        task's own, so the task's other settings of it stay; an object replaces it whole."""
+        task's own, so the task's other settings of it stay; an object replaces it whole.
+        ``keep_incumbent=False`` drops the task's settings of the incumbent check it turns
+        off (Pendulum's ``incumbent_margin``, InvertedPendulum's ``incumbent_tolerance``)."""
         merged = dict(self.settings)
+        if overrides.get("keep_incumbent") is False:  # no check: the task's refinements of it
+            for key in _INCUMBENT_CHECK_SETTINGS:  # go too (the user's own are still errors)
+                merged.pop(key, None)
         for key, value in overrides.items():
             own = merged.get(key)
             if isinstance(value, Mapping) and isinstance(own, Mapping):
@@ -292,7 +307,8 @@ THESIS_TASKS: dict[str, Task] = {
                 "restarts": 1,
                 # a quarter of the particles (8 of 30 when measured, 2 of 10 now) go on where
                 # the previous generation's best left its particles, so the fitness sees the
-                # steps past H = 35 where the models predict failures: reach by 3 / stays through 10 on 13/10 of 20 seeds against 5/3
+                # steps past H = 35 where the models predict failures: reach by 3 / stays
+                # through 10 on 13/10 of 20 seeds against 5/3
                 # (docs/findings.md; pendulum_continued_starts*). MountainCar and
                 # InvertedPendulum share it (the latter with a check over its episode); the
                 # double pendulum keeps 0: on its new seeds 10-15 it reached 9100 by episode

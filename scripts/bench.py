@@ -881,10 +881,10 @@ SECTIONS = [
     ("quickstart", "The README's quickstart, wall time", "quickstart --repeats 3"),
     (
         "quickstart_generations",
-        "The quickstart with 10 particles for 180 CMA-ES generations, or with snapshots "
-        "(issue 17 candidates)",
-        "quickstart --repeats 2 --variant '--particles 10 --cmaes.generations 180 "
-        "--incumbent-margin 2' --variant '--cmaes.snapshots 6'",
+        "The quickstart against the thesis's search (30 particles for 60 CMA-ES generations, "
+        "no margin in the incumbent check)",
+        "quickstart --repeats 2 --variant '--particles 30 --cmaes.generations 60 "
+        "--incumbent-margin 0'",
     ),
 ]
 

@@ -50,10 +50,12 @@ SCRIPT_FLAGS = """script flags (every other flag is a field of the agent's confi
                       were seen to run much slower, BENCHMARKS.md); with --resume the
                       run's own unless given (the same seed, threads and workers give the
                       same run, bit for bit)
-  --workers N         bps: processes that share each CMA-ES generation's candidates
-                      (default 2 where there are 2 CPUs, else 1; 1.2-1.6x faster on 2
-                      idle cores, BENCHMARKS.md; results differ from 1 process by round-off,
-                      which CMA-ES can amplify); with --resume the run's own unless given
+  --workers N         bps: processes that run an epoch's CMA-ES searches side by side
+                      (restarts > 0: the same results as 1 process) or share a single
+                      search's generations (results differ from 1 process by round-off,
+                      which CMA-ES can amplify); default 2 where there are 2 CPUs, else 1;
+                      1.2-1.6x faster on 2 idle cores, BENCHMARKS.md; with --resume the
+                      run's own unless given
   --resume RUN_DIR    continue the bps, pilco or deep_pilco run in RUN_DIR from its last
                       checkpoint (with its own config and agent kind; only --episodes, to
                       extend it, --quiet, --threads and --workers apply)
@@ -120,7 +122,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any]:
             default = dataclasses.replace(default, episodes=args.episodes)
         cls = PILCOConfig if pilco else DeepPILCOConfig
     else:
-        default = thesis_config(args.env)
+        # without the incumbent check, the task's own settings of it go too (Task.config)
+        off = {"keep_incumbent": False} if "--no-keep-incumbent" in rest else {}
+        default = thesis_config(args.env, **off)
         if args.episodes is not None:
             default = default.replace(episodes=args.episodes)
         if default.reward_prior is None and any(a.startswith("--reward-prior.") for a in rest):

@@ -134,6 +134,19 @@ def test_incumbent_options_without_what_they_act_on_are_refused(overrides, match
         thesis_config("Pendulum-v1", **overrides)
 
 
+def test_turning_the_check_off_drops_the_tasks_own_settings_of_it():
+    """Pendulum's incumbent_margin and InvertedPendulum's incumbent_tolerance are the task's,
+    not the user's: keep_incumbent=False takes them away with the check, where the same given
+    by the user is refused (above)."""
+    pendulum = thesis_config("Pendulum-v1")
+    assert pendulum.incumbent_margin == 2.0
+    off = thesis_config("Pendulum-v1", keep_incumbent=False)
+    assert not off.keep_incumbent and off.incumbent_margin == 0.0
+    assert off.particles == pendulum.particles  # the task's other settings stay
+    ip = thesis_config("InvertedPendulumBulletEnv-v0", keep_incumbent=False)
+    assert ip.incumbent_tolerance == 0.0
+
+
 def test_bad_popsize():
     with pytest.raises(ValueError, match="popsize"):
         CMAESConfig(popsize=0)
@@ -763,6 +776,8 @@ def test_train_script_flags_are_the_config_fields():
     assert cfg.cmaes.popsize == 5 and cfg.hidden == (4, 4) and cfg.episodes == 6
     _, cfg = train.parse_args(["--no-belief-tracking", "--imagined-termination", "True"])
     assert cfg.belief_tracking is False and cfg.imagined_termination is True
+    _, cfg = train.parse_args(["--env", "Pendulum-v1", "--no-keep-incumbent"])  # its margin goes
+    assert cfg == thesis_config("Pendulum-v1", keep_incumbent=False)
     # every field of the config is a flag, nested ones with their prefix
     import dataclasses
 

@@ -120,6 +120,12 @@ def test_rows_record_the_episode_check_as_the_steps_it_runs(tmp_path):
         assert config.incumbent_horizon == steps and resolved["incumbent_horizon"] == steps
 
 
+def test_a_spec_without_the_incumbent_check_drops_the_tasks_settings_of_it(tmp_path):
+    spec = load_spec(_spec_file(tmp_path, BASE + "[overrides]\nkeep_incumbent = false\n"))
+    config, resolved = resolve_config(spec)  # Pendulum's incumbent_margin = 2 goes with it
+    assert not config.keep_incumbent and resolved["incumbent_margin"] == 0.0
+
+
 def test_override_merge_and_errors(tmp_path):
     spec = load_spec(
         _spec_file(
@@ -131,7 +137,7 @@ def test_override_merge_and_errors(tmp_path):
     config, resolved = resolve_config(spec)
     assert config.hidden == (4, 4) and config.incumbent_horizon is None
     assert config.episodes == 2 and config.cmaes.popsize == 5
-    assert config.cmaes.generations == type(config.cmaes)().generations  # merged key-wise
+    assert config.cmaes.generations == 180  # Pendulum's own, kept: merged key-wise
     assert config.reward_prior.prior_std == 50.0 and config.reward_prior.noise_std == 1.0
     assert resolved["hidden"] == [4, 4] and json.loads(json.dumps(resolved)) == resolved
     cases = [
