@@ -347,10 +347,13 @@ def test_refit_keeps_the_policy_that_ran():
 
 
 def _judged_agent():
-    """A Pendulum agent fitted to its random episode, set up for the incumbent check."""
+    """A Pendulum agent fitted to its random episode, set up for the incumbent check (the
+    plain check: Pendulum's own incumbent_margin of 2 off, the tests below set what they
+    test)."""
     config = tiny(
-        reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30
-    )
+        reward="known", features=20, eval_particles=60, keep_incumbent=True, incumbent_horizon=30,
+        incumbent_margin=0.0,
+    )  # fmt: skip
     agent = BayesPolicySearchAgent("Pendulum-v1", config, seed=0)
     agent.learn(1)
     agent.world.fit()
