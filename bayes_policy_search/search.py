@@ -91,10 +91,10 @@ class PolicySearch:
         for o in outcomes[1:]:
             if o.result.best_fitness > result.best_fitness:
                 result = o.result  # the logged fitness scalars follow the best search
-        if any(o.float64 for o in outcomes) and not _float64(engine):
-            if isinstance(engine, SharedEngine):  # the rest of the epoch in float64, as one
-                engine.use_float64()  # search that fell back makes it in one process
-            else:
+        if any(o.float64 for o in outcomes):  # the rest of the epoch in float64, as one
+            if isinstance(engine, SharedEngine):  # search that fell back makes it in one
+                engine.use_float64()  # process: here and in every worker's copy
+            elif not _float64(engine):
                 engine._float64_fallback = True
         pools = [_judged_vectors(o.result) for o in outcomes]  # per search: reported, earlier
         theta = pools[0][0]
