@@ -78,8 +78,8 @@ class PolicySearch:
         ``last_episode``: see :meth:`incumbent_check`). Returns the chosen ``(n,)`` vector and
         ``cmaes/*`` scalars.
 
-        ``sample_starts``: this epoch's start states for the searches (None: the one given at
-        construction); a picklable one (``WorldModel.start_sampler``) lets a
+        ``sample_starts``: this epoch's start states for the searches, the judge and the check
+        (None: the one given at construction); a picklable one (``WorldModel.start_sampler``) lets a
         :class:`~bayes_policy_search.parallel.SharedEngine` run the searches side by side.
         Each search draws from its own streams (:func:`search_jobs`), so the result is the
         same wherever the searches run."""
@@ -100,12 +100,13 @@ class PolicySearch:
         theta = pools[0][0]
         scalars: dict[str, float] = {}
         if sum(len(p) for p in pools) > 1:
-            theta, check = self.select_restart(pools, judge_engine)
+            theta, check = self.select_restart(pools, judge_engine, sampler)
             scalars.update(check)
         if check_incumbent:
             theta, check = self.incumbent_check(
-                x0.to(torch.float64), theta, judge_engine, incumbent_engine, last_episode
-            )
+                x0.to(torch.float64), theta, judge_engine, incumbent_engine, last_episode,
+                sampler,
+            )  # fmt: skip
             scalars.update(check)
         last = result.history[-1]
         scalars.update(
@@ -122,12 +123,17 @@ class PolicySearch:
         return theta, scalars
 
     def judge(
-        self, thetas: list[Tensor], engine: RolloutEngine, particles: int | None = None
+        self,
+        thetas: list[Tensor],
+        engine: RolloutEngine,
+        particles: int | None = None,
+        sample_starts: StartSampler | None = None,
     ) -> Tensor:
         """Imagined returns ``(len(thetas), P)`` of flat policies on one fresh draw of start
-        states and noise, ``P = particles`` (None: ``config.eval_particles``)."""
+        states (``sample_starts``; None: the construction one) and noise, ``P = particles``
+        (None: ``config.eval_particles``)."""
         P = self.config.eval_particles if particles is None else particles
-        s0 = self.sample_starts(P, self.generator)
+        s0 = (sample_starts or self.sample_starts)(P, self.generator)
         noise = engine.draw_noise(P, self.generator)
         stacked = torch.stack([torch.as_tensor(t) for t in thetas]).to(engine.device, torch.float64)
         return engine.evaluate(stacked, s0, noise).particle_returns.cpu()
@@ -139,6 +145,7 @@ class PolicySearch:
         engine: RolloutEngine,
         incumbent_engine: RolloutEngine | None = None,
         last_episode: tuple[Tensor, float] | None = None,
+        sample_starts: StartSampler | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """The better of two flat policies (``config.keep_incumbent``). Ties go to the
         candidate; with ``config.incumbent_margin`` > 0 it must win by that many standard
@@ -147,17 +154,18 @@ class PolicySearch:
         ``incumbent_engine`` the incumbent runs there (its belief input on the fit it was
         chosen under, ``config.incumbent_own_fit``), on the same starts and noise.
 
-        ``last_episode``: the incumbent's own last real episode as ``(start state, real
+        ``sample_starts``: where the check's start states come from (None: the construction
+        one). ``last_episode``: the incumbent's own last real episode as ``(start state, real
         return over the check's horizon)`` (``WorldModel.last_episode_return``). With
         ``config.incumbent_bias_correction`` the incumbent's imagined return is corrected by
         the models' error on that episode, ``real - imagined from its start``, before the
         comparison: where the models underrate a policy that worked, a candidate they rate
         alike no longer replaces it."""
         if incumbent_engine is None:
-            returns = self.judge([incumbent, candidate], engine)  # (2, P)
+            returns = self.judge([incumbent, candidate], engine, None, sample_starts)  # (2, P)
         else:
             P = self.config.eval_particles
-            s0 = self.sample_starts(P, self.generator)
+            s0 = (sample_starts or self.sample_starts)(P, self.generator)
             noise = engine.draw_noise(P, self.generator)
             returns = torch.cat(
                 [
@@ -193,7 +201,10 @@ class PolicySearch:
         return (incumbent if keep else candidate).to(torch.float64), scalars
 
     def select_restart(
-        self, pools: list[list[Tensor]], engine: RolloutEngine
+        self,
+        pools: list[list[Tensor]],
+        engine: RolloutEngine,
+        sample_starts: StartSampler | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """The best of the searches' vectors, judged like :meth:`incumbent_check` on one fresh
         draw: ``pools[0]`` is the warm-started search's, then one per restart
@@ -201,8 +212,9 @@ class PolicySearch:
         distribution means (``config.cmaes.snapshots``). Ties go to the earliest listed, the
         warm-started search's reported vector first.
 
-        With ``config.snapshot_particles``, a first round on that many particles (its own fresh
-        draw) keeps each search's best vector, and the judge then compares those alone on
+        ``sample_starts``: where the judge's start states come from (None: the construction
+        one). With ``config.snapshot_particles``, a first round on that many particles (its own
+        fresh draw) keeps each search's best vector, and the judge then compares those alone on
         ``eval_particles`` (a single search: its first round decides); the returns in the
         scalars are the deciding round's."""
         screen = self.config.snapshot_particles
@@ -210,7 +222,8 @@ class PolicySearch:
         screened = screen is not None and snapshots
         picks = [0] * len(pools)  # per search: the index of the vector it enters the judge with
         if screened:
-            rets = self.judge([t for pool in pools for t in pool], engine, screen).mean(-1)
+            flat = [t for pool in pools for t in pool]
+            rets = self.judge(flat, engine, screen, sample_starts).mean(-1)
             start = 0
             for k, pool in enumerate(pools):
                 r = torch.nan_to_num(rets[start : start + len(pool)], nan=-math.inf)
@@ -225,7 +238,7 @@ class PolicySearch:
                 }
             pools = [[pool[j]] for pool, j in zip(pools, picks)]
         flat = [t for pool in pools for t in pool]
-        rets = self.judge(flat, engine).mean(-1).tolist()
+        rets = self.judge(flat, engine, None, sample_starts).mean(-1).tolist()
         finite = [r if math.isfinite(r) else -math.inf for r in rets]
         i = int(np.argmax(finite))  # the first maximum: the warm start wins ties
         firsts = np.cumsum([0] + [len(p) for p in pools[:-1]]).tolist()  # reported vectors

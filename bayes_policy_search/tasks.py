@@ -287,7 +287,7 @@ THESIS_TASKS: dict[str, Task] = {
                 # on 3x the generations at 10 particles (the same imagined particle-steps), with
                 # a replacement in the incumbent check needing 2 standard errors: over seeds
                 # 40-69 reach -200 by episode 3 on 17/30 against 9/30, stays through 10 on
-                # 11/30 against 9/30; the quickstart 1.12x (docs/findings.md;
+                # 11/30 against 9/30; the quickstart 1.13x (docs/findings.md;
                 # pendulum_particles_10_generations_180_margin_2_seeds_40_59, _60_69)
                 "particles": 10,
                 "cmaes": {"generations": 180},

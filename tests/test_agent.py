@@ -589,7 +589,7 @@ def test_incumbent_check_keeps_the_policy_the_model_scores_higher():
 
     agent.search.select_restart = recording
     agent.learn(2)
-    (((pools, _engine), kept),) = chosen
+    (((pools, _engine, _starts), kept),) = chosen
     ((warm,), (restart,)) = pools  # one vector per search: no snapshots by default
     restarts = [restart]
     assert not torch.equal(warm, restart)  # two separate searches
@@ -623,8 +623,8 @@ def test_snapshot_screen_keeps_each_searchs_best_then_judges_one_per_search():
     search.generator.set_state(state)
     calls = []
     judge = search.judge
-    search.judge = lambda thetas, e, particles=None: (
-        calls.append((len(thetas), particles)) or judge(thetas, e, particles)
+    search.judge = lambda thetas, e, particles=None, starts=None: (
+        calls.append((len(thetas), particles)) or judge(thetas, e, particles, starts)
     )
     chosen, scalars = search.select_restart(pools, engine)
     assert calls == [(6, 40), (2, None)]  # every vector on 40 particles, then one per search

@@ -115,3 +115,20 @@ def test_each_search_starts_at_the_epochs_precision_and_a_fallback_holds_after()
     engine = _FallbackEngine()
     search.run(torch.zeros(2, dtype=torch.float64), engine, engine, check_incumbent=False)
     assert engine.precisions == [False, False, True, False, False, True, True]
+
+
+def test_the_epochs_sampler_feeds_the_searches_the_judge_and_the_check():
+    """A sampler given to run() is the one every draw of that epoch uses, not the
+    construction one."""
+    search, engine = _two_searches()
+    search.config = search.config.replace(keep_incumbent=True)
+
+    def epoch(P: int, generator: torch.Generator) -> torch.Tensor:
+        return torch.full((P, 2), 7.0, dtype=torch.float64)
+
+    search.run(
+        torch.zeros(2, dtype=torch.float64), engine, engine, check_incumbent=True,
+        sample_starts=epoch,
+    )  # fmt: skip
+    assert len(engine.starts) == 6 + 1 + 1  # two searches of 3 generations, judge, check
+    assert all(bool((s == 7.0).all()) for s in engine.starts)
